@@ -1,0 +1,1 @@
+"""CLI commands; each module exposes ``register(app)`` adding its typer command(s)."""

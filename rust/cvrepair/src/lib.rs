@@ -1,0 +1,36 @@
+//! # cvrepair: the metrology core
+//!
+//! Pure-Rust algorithms behind the `cvrepair` Python package, usable from any Rust program.
+//! Conventions (frames, units, transforms) follow `CONVENTIONS.md` of the project: lengths in
+//! millimetres, angles in radians, rigid transforms as 4x4 homogeneous `f64` matrices where
+//! `T_a_b` maps coordinates in frame b to frame a (`p_a = T_a_b * p_b`).
+//!
+//! One module per job:
+//! - [`mesh`]: the validated triangle mesh (parry3d BVH) every mesh query shares.
+//! - [`frames`]: rigid transforms and the laser-to-part frame chain (reconstruction).
+//! - [`filters`]: spike / mixed-pixel removal, statistical outliers, voxel grid, normals.
+//! - [`raycast`]: casting scanner rays against triangle meshes (parry3d BVH).
+//! - [`knn`]: nearest-neighbour search (kiddo KD-tree) shared by filters and ICP.
+//! - [`conic`]: circle and ellipse fits (algebraic, geometric, robust, batched).
+//! - [`cylinder`]: joint rotation-axis / cylinder estimator for calibration.
+//! - [`icp`]: robust, degeneracy-aware ICP (correspondences, factors, solver).
+//! - [`sdf`]: signed distance of points to a triangle mesh.
+//! - [`toolpath`], [`collision`], [`feed`]: repair tool paths, collision checks, feed scheduling.
+//! - [`dexel`]: material removal on a cylindrical height field of a turned part.
+
+pub mod error;
+pub mod mesh;
+pub mod frames;
+pub mod filters;
+pub mod raycast;
+pub mod knn;
+pub mod conic;
+pub mod cylinder;
+pub mod icp;
+pub mod sdf;
+pub mod toolpath;
+pub mod collision;
+pub mod feed;
+pub mod dexel;
+
+pub use error::{Error, Result};

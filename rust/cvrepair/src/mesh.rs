@@ -1,0 +1,158 @@
+//! The validated triangle mesh every mesh query shares (ray casting, closest point, signed
+//! distance, collision).
+//!
+//! A [`Mesh`] wraps parry3d's `TriMesh`, whose bounding-volume hierarchy is built once at
+//! construction. Vertices are in mm in the mesh's own frame (for a CAD model, the part frame P).
+//! Construction refuses empty, non-finite and out-of-range input, drops degenerate and duplicate
+//! triangles (counting them, so callers can warn), and tries to compute the pseudo-normals that
+//! make the sign of a distance reliable; when the mesh is not an oriented 2-manifold the mesh is
+//! still usable for unsigned queries and [`Mesh::is_oriented`] says so.
+
+use nalgebra::Point3;
+use parry3d_f64::shape::{TriMesh, TriMeshFlags};
+
+use crate::error::{Error, Result};
+
+/// A triangle mesh with its BVH, in mm, in the frame its vertices are given in.
+#[derive(Clone)]
+pub struct Mesh {
+    /// The parry3d mesh (BVH, optional pseudo-normals).
+    pub trimesh: TriMesh,
+    /// Whether pseudo-normals (and so reliable inside/outside signs) are available.
+    oriented: bool,
+    /// Triangles dropped as degenerate (zero area) or duplicated at construction.
+    dropped_triangles: usize,
+}
+
+impl Mesh {
+    /// Build a mesh from vertices (mm) and triangles (indices into `vertices`).
+    ///
+    /// Errors name the offending vertex or triangle: no triangles, a non-finite vertex, an index
+    /// out of range, or every triangle degenerate.
+    pub fn new(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Self> {
+        if faces.is_empty() {
+            return Err(Error::Geometry("mesh has no faces; expected at least one triangle".into()));
+        }
+        if let Some(i) = vertices.iter().position(|v| v.iter().any(|c| !c.is_finite())) {
+            return Err(Error::Geometry(format!("mesh vertex {i} is not finite: {:?}", vertices[i])));
+        }
+        let nv = vertices.len() as u64;
+        if let Some(i) = faces.iter().position(|f| f.iter().any(|&k| u64::from(k) >= nv)) {
+            return Err(Error::Geometry(format!(
+                "mesh face {i} = {:?} indexes a vertex >= the {nv} vertices given",
+                faces[i]
+            )));
+        }
+        let points: Vec<Point3<f64>> = vertices.iter().map(|v| Point3::new(v[0], v[1], v[2])).collect();
+        let mut kept: Vec<[u32; 3]> = Vec::with_capacity(faces.len());
+        let mut seen = std::collections::HashSet::with_capacity(faces.len());
+        for f in faces {
+            let (a, b, c) = (points[f[0] as usize], points[f[1] as usize], points[f[2] as usize]);
+            let area2 = (b - a).cross(&(c - a)).norm();
+            let scale = (b - a).norm().max((c - a).norm()).max(1e-300);
+            if area2 <= 1e-12 * scale * scale {
+                continue;
+            }
+            let mut key = *f;
+            key.sort_unstable();
+            if seen.insert(key) {
+                kept.push(*f);
+            }
+        }
+        if kept.is_empty() {
+            return Err(Error::Geometry(format!(
+                "all {} mesh faces are degenerate (zero area); expected real triangles",
+                faces.len()
+            )));
+        }
+        let dropped_triangles = faces.len() - kept.len();
+        let oriented_flags = TriMeshFlags::ORIENTED | TriMeshFlags::MERGE_DUPLICATE_VERTICES;
+        match TriMesh::with_flags(points.clone(), kept.clone(), oriented_flags) {
+            Ok(trimesh) if trimesh.pseudo_normals().is_some() => {
+                let oriented = is_closed_and_consistent(trimesh.indices());
+                Ok(Mesh { trimesh, oriented, dropped_triangles })
+            }
+            _ => {
+                let trimesh = TriMesh::new(points, kept)
+                    .map_err(|e| Error::Geometry(format!("mesh could not be built: {e:?}")))?;
+                Ok(Mesh { trimesh, oriented: false, dropped_triangles })
+            }
+        }
+    }
+
+    /// True when pseudo-normals exist, so signed distances have reliable signs.
+    pub fn is_oriented(&self) -> bool {
+        self.oriented
+    }
+
+    /// Number of degenerate or duplicate triangles dropped at construction.
+    pub fn dropped_triangles(&self) -> usize {
+        self.dropped_triangles
+    }
+
+    /// Number of triangles kept.
+    pub fn num_triangles(&self) -> usize {
+        self.trimesh.num_triangles()
+    }
+}
+
+/// A closed, consistently oriented surface has every directed edge exactly once and its
+/// reverse exactly once; only then do pseudo-normal signs mean inside/outside everywhere.
+fn is_closed_and_consistent(indices: &[[u32; 3]]) -> bool {
+    let mut directed = std::collections::HashMap::with_capacity(indices.len() * 3);
+    for t in indices {
+        for k in 0..3 {
+            *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0u32) += 1;
+        }
+    }
+    directed.iter().all(|(&(a, b), &n)| n == 1 && directed.get(&(b, a)) == Some(&1))
+}
+
+impl std::fmt::Debug for Mesh {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Mesh")
+            .field("triangles", &self.num_triangles())
+            .field("vertices", &self.trimesh.vertices().len())
+            .field("oriented", &self.oriented)
+            .field("dropped_triangles", &self.dropped_triangles)
+            .finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tetra() -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
+        let v = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let f = vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]];
+        (v, f)
+    }
+
+    #[test]
+    fn closed_tetrahedron_is_oriented() {
+        let (v, f) = tetra();
+        let m = Mesh::new(&v, &f).unwrap();
+        assert!(m.is_oriented());
+        assert_eq!(m.num_triangles(), 4);
+    }
+
+    #[test]
+    fn bad_meshes_are_refused_with_a_reason() {
+        let (v, _) = tetra();
+        assert!(Mesh::new(&v, &[]).unwrap_err().to_string().contains("no faces"));
+        assert!(Mesh::new(&v, &[[0, 1, 9]]).unwrap_err().to_string().contains("face 0"));
+        assert!(Mesh::new(&v, &[[0, 0, 1]]).unwrap_err().to_string().contains("degenerate"));
+        let mut bad = v.clone();
+        bad[2][1] = f64::NAN;
+        assert!(Mesh::new(&bad, &[[0, 1, 2]]).unwrap_err().to_string().contains("vertex 2"));
+    }
+
+    #[test]
+    fn open_mesh_is_usable_but_not_oriented() {
+        let (v, f) = tetra();
+        let m = Mesh::new(&v, &f[..2]).unwrap();
+        assert!(!m.is_oriented());
+        assert_eq!(m.num_triangles(), 2);
+    }
+}
