@@ -30,6 +30,26 @@ class Mesh:
 
 # --- geometry: frame chain, filters, ray casting, knn (owner: foundation) ---
 
+class KdTree:
+    """3-D k-d tree over (N, 3) float64 points (mm, any frame); built once, queried in parallel.
+
+    Distances are Euclidean in mm; indices are rows of the points the tree was built on.
+    """
+    def __init__(self, points: npt.NDArray[np.float64]) -> None: ...
+    def __len__(self) -> int: ...
+    def query(
+        self, queries: npt.NDArray[np.float64], k: int
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        """k nearest points of each query, nearest first: (dist (Q, k) mm, idx (Q, k))."""
+    def nearest(
+        self, queries: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        """Nearest point of each query: (dist (Q,) mm, idx (Q,))."""
+    def query_radius(
+        self, queries: npt.NDArray[np.float64], radius: float
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """Points within radius mm (inclusive), compressed rows: (offsets (Q+1,), idx, dist)."""
+
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
 # --- registration: ICP, signed distance (owner: registration) ---
