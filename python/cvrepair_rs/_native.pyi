@@ -50,6 +50,28 @@ class KdTree:
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         """Points within radius mm (inclusive), compressed rows: (offsets (Q+1,), idx, dist)."""
 
+def cast_rays(
+    mesh: Mesh,
+    origins: npt.NDArray[np.float64],
+    directions: npt.NDArray[np.float64],
+    max_toi: float = ...,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """First hit of each ray (mesh frame, mm), parallel, GIL released.
+
+    Directions (R, 3) need not be unit; they are normalised and toi is the distance in mm
+    (<= max_toi, default inf). Both triangle sides are hit. Returns (toi (R,) NaN = miss,
+    face (R,) int64 index into the faces given to Mesh, -1 = miss, normal (R, 3) unit
+    winding-order normal of the triangle hit, NaN = miss).
+    """
+
+def segments_occluded(
+    mesh: Mesh,
+    starts: npt.NDArray[np.float64],
+    ends: npt.NDArray[np.float64],
+    eps_mm: float = ...,
+) -> npt.NDArray[np.bool_]:
+    """(R,) True where the mesh crosses start->end strictly between start+eps and end-eps (mm)."""
+
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
 # --- registration: ICP, signed distance (owner: registration) ---

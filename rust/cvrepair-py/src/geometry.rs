@@ -11,6 +11,7 @@ use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArrayDyn, PyUnty
 use pyo3::prelude::*;
 
 use crate::errors::{run_detached, InputError};
+use crate::mesh::PyMesh;
 
 // ---------------------------------------------------------------------------------------------
 // input / output helpers
@@ -172,8 +173,58 @@ impl PyKdTree {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// ray casting
+
+/// Cast rays against a mesh, in parallel (GIL released).
+///
+/// `origins`, `directions`: (R, 3) float64 in the mesh's frame, mm. Directions need not be unit:
+/// they are normalised, and `toi` is the Euclidean distance in mm from the origin to the first
+/// surface crossed (either side of a triangle), up to `max_toi` mm (`inf` for no limit).
+/// Returns `(toi (R,) float64, NaN = miss; face (R,) int64, the index in the faces the Mesh was
+/// built from, -1 = miss; normal (R, 3) float64, the hit triangle's unit winding-order normal,
+/// NaN = miss)`.
+#[pyfunction]
+#[pyo3(signature = (mesh, origins, directions, max_toi = f64::INFINITY))]
+fn cast_rays<'py>(
+    py: Python<'py>,
+    mesh: &Bound<'py, PyMesh>,
+    origins: &Bound<'py, PyAny>,
+    directions: &Bound<'py, PyAny>,
+    max_toi: f64,
+) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray2<f64>>)> {
+    let o = Points3::new(origins, "cast_rays origins")?;
+    let d = Points3::new(directions, "cast_rays directions")?;
+    let (o, d) = (o.rows(), d.rows());
+    let mesh = &mesh.get().inner;
+    let hits = run_detached(py, "cast_rays", || cvrepair::raycast::cast_rays(mesh, &o, &d, max_toi))?;
+    Ok((PyArray1::from_vec(py, hits.distance_mm), PyArray1::from_vec(py, hits.face), points_out(py, hits.normal)?))
+}
+
+/// For each segment `starts[i] -> ends[i]` ((R, 3) float64, mesh frame, mm): True when the mesh
+/// crosses it strictly between `start + eps_mm` and `end - eps_mm` (along the segment).
+/// The simulator's camera sees a lit point only if its segment to the camera is not occluded.
+#[pyfunction]
+#[pyo3(signature = (mesh, starts, ends, eps_mm = 1e-6))]
+fn segments_occluded<'py>(
+    py: Python<'py>,
+    mesh: &Bound<'py, PyMesh>,
+    starts: &Bound<'py, PyAny>,
+    ends: &Bound<'py, PyAny>,
+    eps_mm: f64,
+) -> PyResult<Bound<'py, PyArray1<bool>>> {
+    let s = Points3::new(starts, "segments_occluded starts")?;
+    let e = Points3::new(ends, "segments_occluded ends")?;
+    let (s, e) = (s.rows(), e.rows());
+    let mesh = &mesh.get().inner;
+    let occ = run_detached(py, "segments_occluded", || cvrepair::raycast::segments_occluded(mesh, &s, &e, eps_mm))?;
+    Ok(PyArray1::from_vec(py, occ))
+}
+
 /// Register this domain's functions on the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyKdTree>()?;
+    m.add_function(wrap_pyfunction!(cast_rays, m)?)?;
+    m.add_function(wrap_pyfunction!(segments_occluded, m)?)?;
     Ok(())
 }

@@ -22,6 +22,8 @@ pub struct Mesh {
     oriented: bool,
     /// Triangles dropped as degenerate (zero area) or duplicated at construction.
     dropped_triangles: usize,
+    /// For each kept triangle, its index in the faces given to [`Mesh::new`].
+    source_faces: Vec<u32>,
 }
 
 impl Mesh {
@@ -45,8 +47,9 @@ impl Mesh {
         }
         let points: Vec<Point3<f64>> = vertices.iter().map(|v| Point3::new(v[0], v[1], v[2])).collect();
         let mut kept: Vec<[u32; 3]> = Vec::with_capacity(faces.len());
+        let mut source_faces: Vec<u32> = Vec::with_capacity(faces.len());
         let mut seen = std::collections::HashSet::with_capacity(faces.len());
-        for f in faces {
+        for (fi, f) in faces.iter().enumerate() {
             let (a, b, c) = (points[f[0] as usize], points[f[1] as usize], points[f[2] as usize]);
             let area2 = (b - a).cross(&(c - a)).norm();
             let scale = (b - a).norm().max((c - a).norm()).max(1e-300);
@@ -57,6 +60,7 @@ impl Mesh {
             key.sort_unstable();
             if seen.insert(key) {
                 kept.push(*f);
+                source_faces.push(fi as u32);
             }
         }
         if kept.is_empty() {
@@ -70,12 +74,12 @@ impl Mesh {
         match TriMesh::with_flags(points.clone(), kept.clone(), oriented_flags) {
             Ok(trimesh) if trimesh.pseudo_normals().is_some() => {
                 let oriented = is_closed_and_consistent(trimesh.indices());
-                Ok(Mesh { trimesh, oriented, dropped_triangles })
+                Ok(Mesh { trimesh, oriented, dropped_triangles, source_faces })
             }
             _ => {
                 let trimesh = TriMesh::new(points, kept)
                     .map_err(|e| Error::Geometry(format!("mesh could not be built: {e:?}")))?;
-                Ok(Mesh { trimesh, oriented: false, dropped_triangles })
+                Ok(Mesh { trimesh, oriented: false, dropped_triangles, source_faces })
             }
         }
     }
@@ -93,6 +97,12 @@ impl Mesh {
     /// Number of triangles kept.
     pub fn num_triangles(&self) -> usize {
         self.trimesh.num_triangles()
+    }
+
+    /// Index, in the faces given to [`Mesh::new`], of kept triangle `kept` (parry's numbering).
+    /// Queries report faces in the caller's numbering through this map.
+    pub fn source_face(&self, kept: usize) -> usize {
+        self.source_faces[kept] as usize
     }
 }
 
