@@ -72,6 +72,26 @@ def segments_occluded(
 ) -> npt.NDArray[np.bool_]:
     """(R,) True where the mesh crosses start->end strictly between start+eps and end-eps (mm)."""
 
+def laser_to_frame(
+    x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    theta: npt.NDArray[np.float64],
+    station: npt.NDArray[np.int32] | npt.NDArray[np.int64],
+    T_table_laser: npt.NDArray[np.float64],
+    T_table_stage: npt.NDArray[np.float64],
+    T_stage_part0: npt.NDArray[np.float64],
+    frame: str = "part",
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+    """Laser profile points (x, z (M, P) mm, NaN = invalid, dropped) to frame
+    "laser" | "table" | "stage" | "part" per CONVENTIONS:
+    p_P = inv(T_stage_part0) @ Rx(-theta) @ inv(T_table_stage) @ T_table_laser[station] @ (x, 0, z).
+    theta (M,) rad; station (M,) index into T_table_laser (K, 4, 4). Returns (points (N, 3) mm,
+    profile (N,), index in profile (N,), station (N,)) in profile order.
+    """
+
+def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """p_a = T_a_b @ p_b for (N, 3) points in mm (parallel)."""
+
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
 # --- registration: ICP, signed distance (owner: registration) ---

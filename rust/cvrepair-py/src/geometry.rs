@@ -6,6 +6,7 @@
 
 use std::borrow::Cow;
 
+use nalgebra::Matrix4;
 use numpy::ndarray::Array2;
 use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -221,10 +222,190 @@ fn segments_occluded<'py>(
     Ok(PyArray1::from_vec(py, occ))
 }
 
+// ---------------------------------------------------------------------------------------------
+// frame chain
+
+/// Read one 4x4 float64 rigid transform; errors name `what`.
+fn transform4(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Matrix4<f64>> {
+    let arr = obj.extract::<numpy::PyReadonlyArray2<'_, f64>>().map_err(|_| {
+        InputError::new_err(format!("{what}: expected a (4, 4) float64 homogeneous rigid transform, got {}", describe(obj)))
+    })?;
+    crate::convert::transform(&arr, what)
+}
+
+/// Read a (K, 4, 4) stack of rigid transforms (a single (4, 4) counts as K = 1).
+fn transforms4(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<Matrix4<f64>>> {
+    let expect = "a (K, 4, 4) float64 array of rigid transforms";
+    let arr = obj
+        .extract::<PyReadonlyArrayDyn<'_, f64>>()
+        .map_err(|_| InputError::new_err(format!("{what}: expected {expect}, got {}", describe(obj))))?;
+    let shape = arr.shape().to_vec();
+    if shape.len() == 2 {
+        return Ok(vec![transform4(obj, what)?]);
+    }
+    if shape.len() != 3 || shape[1] != 4 || shape[2] != 4 {
+        return Err(InputError::new_err(format!("{what}: expected {expect}, got shape {shape:?}")));
+    }
+    let v = arr.as_array();
+    Ok((0..shape[0]).map(|k| Matrix4::from_fn(|r, c| v[[k, r, c]])).collect())
+}
+
+/// A 1-D float64 array of exactly `n` values.
+fn vector_f64<'py>(obj: &Bound<'py, PyAny>, n: usize, what: &str) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    let expect = format!("a ({n},) float64 array (one per profile)");
+    let arr = array::<f64>(obj, 1, what, &expect)?;
+    if arr.shape()[0] != n {
+        return Err(InputError::new_err(format!("{what}: expected {expect}, got shape {:?}", arr.shape())));
+    }
+    Ok(arr)
+}
+
+/// A 1-D integer array of exactly `n` values as i32 (int32 borrowed; int64 converted with a
+/// range check).
+fn vector_i32(obj: &Bound<'_, PyAny>, n: usize, what: &str) -> PyResult<Vec<i32>> {
+    let expect = format!("a ({n},) int32 array (one per profile)");
+    let values: Vec<i32> = if let Ok(a) = obj.extract::<PyReadonlyArrayDyn<'_, i32>>() {
+        if a.ndim() != 1 {
+            return Err(InputError::new_err(format!("{what}: expected {expect}, got shape {:?}", a.shape())));
+        }
+        data(&a).into_owned()
+    } else if let Ok(a) = obj.extract::<PyReadonlyArrayDyn<'_, i64>>() {
+        if a.ndim() != 1 {
+            return Err(InputError::new_err(format!("{what}: expected {expect}, got shape {:?}", a.shape())));
+        }
+        let mut out = Vec::with_capacity(a.len());
+        for (i, &v) in a.as_array().iter().enumerate() {
+            out.push(i32::try_from(v).map_err(|_| InputError::new_err(format!("{what}[{i}] = {v} does not fit in int32")))?);
+        }
+        out
+    } else {
+        return Err(InputError::new_err(format!("{what}: expected {expect}, got {}", describe(obj))));
+    };
+    if values.len() != n {
+        return Err(InputError::new_err(format!("{what}: expected {expect}, got {} values", values.len())));
+    }
+    Ok(values)
+}
+
+/// Profile grids x, z as float32 or float64 (M, P) arrays (both the same dtype).
+enum Grid<'py> {
+    F32(PyReadonlyArrayDyn<'py, f32>, PyReadonlyArrayDyn<'py, f32>),
+    F64(PyReadonlyArrayDyn<'py, f64>, PyReadonlyArrayDyn<'py, f64>),
+}
+
+impl<'py> Grid<'py> {
+    fn new(x: &Bound<'py, PyAny>, z: &Bound<'py, PyAny>) -> PyResult<Self> {
+        let expect = "an (M, P) float32 (or float64) array of laser coordinates in mm, NaN = invalid";
+        let grid = if x.extract::<PyReadonlyArrayDyn<'py, f32>>().is_ok() {
+            Grid::F32(array::<f32>(x, 2, "x", expect)?, array::<f32>(z, 2, "z (same dtype as x)", expect)?)
+        } else {
+            Grid::F64(array::<f64>(x, 2, "x", expect)?, array::<f64>(z, 2, "z (same dtype as x)", expect)?)
+        };
+        let (sx, sz) = match &grid {
+            Grid::F32(a, b) => (a.shape().to_vec(), b.shape().to_vec()),
+            Grid::F64(a, b) => (a.shape().to_vec(), b.shape().to_vec()),
+        };
+        if sx != sz {
+            return Err(InputError::new_err(format!("x has shape {sx:?} but z has shape {sz:?}; expected the same (M, P)")));
+        }
+        Ok(grid)
+    }
+
+    fn shape(&self) -> (usize, usize) {
+        let s = match self {
+            Grid::F32(a, _) => a.shape(),
+            Grid::F64(a, _) => a.shape(),
+        };
+        (s[0], s[1])
+    }
+}
+
+/// Laser profile points to `frame` ("laser" | "table" | "stage" | "part"), per CONVENTIONS:
+/// `p_P = inv(T_stage_part0) Rx(-theta) inv(T_table_stage) T_table_laser[station] (x, 0, z)`.
+///
+/// `x`, `z`: (M, P) float32/float64 laser coordinates, mm, NaN = invalid (dropped); `theta`:
+/// (M,) float64 stage angle, rad; `station`: (M,) int32 index into `T_table_laser` (K, 4, 4).
+/// Returns `(points (N, 3) float64 mm, profile (N,) int32, index (N,) int32, station (N,)
+/// int32)` in profile order. Parallel, GIL released.
+#[pyfunction]
+#[allow(non_snake_case)]
+#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (x, z, theta, station, T_table_laser, T_table_stage, T_stage_part0, frame = "part"))]
+fn laser_to_frame<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    z: &Bound<'py, PyAny>,
+    theta: &Bound<'py, PyAny>,
+    station: &Bound<'py, PyAny>,
+    T_table_laser: &Bound<'py, PyAny>,
+    T_table_stage: &Bound<'py, PyAny>,
+    T_stage_part0: &Bound<'py, PyAny>,
+    frame: &str,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>)> {
+    let frame: cvrepair::frames::Frame = frame.parse().map_err(crate::errors::to_py)?;
+    let grid = Grid::new(x, z)?;
+    let (m, p) = grid.shape();
+    let theta = vector_f64(theta, m, "theta")?;
+    let theta = data(&theta);
+    let station = vector_i32(station, m, "station")?;
+    let chain = cvrepair::frames::FrameChain::new(
+        transforms4(T_table_laser, "T_table_laser")?,
+        transform4(T_table_stage, "T_table_stage")?,
+        transform4(T_stage_part0, "T_stage_part0")?,
+    )
+    .map_err(crate::errors::to_py)?;
+    let rec = match &grid {
+        Grid::F32(xa, za) => {
+            let (xs, zs) = (data(xa), data(za));
+            run_detached(py, "laser_to_frame", || {
+                let g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                cvrepair::frames::laser_to_frame(&g, &chain, frame)
+            })?
+        }
+        Grid::F64(xa, za) => {
+            let (xs, zs) = (data(xa), data(za));
+            run_detached(py, "laser_to_frame", || {
+                let g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                cvrepair::frames::laser_to_frame(&g, &chain, frame)
+            })?
+        }
+    };
+    Ok((
+        points_out(py, rec.points)?,
+        PyArray1::from_vec(py, rec.profile),
+        PyArray1::from_vec(py, rec.index),
+        PyArray1::from_vec(py, rec.station),
+    ))
+}
+
+/// `p_a = T_a_b @ p_b` for (N, 3) float64 points (mm); `T_a_b` a finite 4x4 with last row
+/// 0 0 0 1. Parallel, GIL released.
+#[pyfunction]
+#[allow(non_snake_case)]
+fn transform_points<'py>(
+    py: Python<'py>,
+    T_a_b: &Bound<'py, PyAny>,
+    points: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let expect = "a (4, 4) float64 homogeneous transform";
+    let arr = array::<f64>(T_a_b, 2, "T_a_b", expect)?;
+    if arr.shape() != [4, 4] {
+        return Err(InputError::new_err(format!("T_a_b: expected {expect}, got shape {:?}", arr.shape())));
+    }
+    let v = arr.as_array();
+    let t = Matrix4::from_fn(|r, c| v[[r, c]]);
+    let pts = Points3::new(points, "transform_points points")?;
+    let rows = pts.rows();
+    let out = run_detached(py, "transform_points", || cvrepair::frames::transform_points(&t, &rows))?;
+    points_out(py, out)
+}
+
 /// Register this domain's functions on the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyKdTree>()?;
     m.add_function(wrap_pyfunction!(cast_rays, m)?)?;
     m.add_function(wrap_pyfunction!(segments_occluded, m)?)?;
+    m.add_function(wrap_pyfunction!(laser_to_frame, m)?)?;
+    m.add_function(wrap_pyfunction!(transform_points, m)?)?;
     Ok(())
 }
