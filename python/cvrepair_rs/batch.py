@@ -1,0 +1,893 @@
+"""Batch processing of scan archives, locally (a process pool) or on a Dask cluster.
+
+Every archive named by the inputs (files, folders, globs; expanded deterministically) goes
+through one *task* -- by default :func:`process_archive`, the real pipeline: read the archive,
+then either calibrate it (a calibration scan: kind ``cross_section``, or an archive of the
+calibration's standard part) or reconstruct, register against the CAD model and inspect it
+(:func:`cvrepair_rs.identify.identify`). Each finished archive leaves, in ``DIR/archives/<name>/``,
+its result file (``defects.json`` or ``calibration.json``) and a ``record.json`` holding one
+row of the result table; ``record.json`` is written last and atomically, so its presence means
+the archive is done. The table (``DIR/results.parquet`` and ``DIR/results.csv``) is rebuilt
+from the records, so a crash never loses a finished archive.
+
+A record is matched on a rerun by its *key*: the SHA-256 of the archive's bytes plus the
+SHA-256 of the settings (calibration content, CAD content, parameters, task, cvrepair version).
+Rerunning an interrupted batch with the same arguments therefore skips what is done and finishes
+the rest; changing the calibration, the CAD model or a parameter redoes everything.
+
+Lengths in the table are mm, volumes mm^3, times s; all geometry is in the part (CAD) frame as
+``defects.json`` defines it in CONVENTIONS.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import dataclasses
+import datetime as _dt
+import fcntl
+import glob as _glob
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import re
+import socket
+import time
+import traceback
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from cvrepair_rs.errors import CvRepairError, InputError
+from cvrepair_rs.io import atomic_path, atomic_write, read_json, write_json
+
+__all__ = [
+    "ARCHIVE_SUFFIXES",
+    "ArchiveJob",
+    "ArchiveResult",
+    "BatchSettings",
+    "RESULT_SCHEMA",
+    "expand_inputs",
+    "file_sha256",
+    "make_settings",
+    "process_archive",
+    "read_records",
+    "records_table",
+    "run_archive",
+    "run_batch",
+]
+
+#: File name endings taken as scan archives when a folder is expanded.
+ARCHIVE_SUFFIXES = (".h5", ".hdf5", ".hdf")
+RECORD_FORMAT = "cvrepair.batch.record"
+RECORD_VERSION = 1
+#: Error types that say nothing about the archive itself: such failures are retried on a rerun.
+TRANSIENT_ERRORS = frozenset({"WorkerLost", "KilledWorker", "CancelledError"})
+PHASES = ("read", "reconstruct", "register", "identify", "calibrate", "write")
+
+#: One row per archive. Lengths mm, volumes mm^3, areas mm^2, times s.
+RESULT_SCHEMA = pa.schema(
+    [
+        ("path", pa.string()),
+        ("content_sha256", pa.string()),
+        ("part_name", pa.string()),
+        ("kind", pa.string()),
+        ("action", pa.string()),  # "identify" | "calibrate" | "" when the archive was unreadable
+        ("status", pa.string()),  # "ok" | "failed"
+        ("error_type", pa.string()),
+        ("error", pa.string()),
+        ("n_defects", pa.int64()),
+        ("n_excess", pa.int64()),
+        ("n_missing", pa.int64()),
+        ("total_volume_mm3", pa.float64()),
+        ("largest_volume_mm3", pa.float64()),
+        ("max_height_mm", pa.float64()),  # highest excess material above the CAD surface
+        ("max_depth_mm", pa.float64()),  # deepest missing material below it
+        ("registration_rmse_mm", pa.float64()),  # identify: ICP RMSE; calibrate: fit residual RMS
+        ("registration_fitness", pa.float64()),
+        ("n_points", pa.int64()),
+        *[(f"t_{phase}_s", pa.float64()) for phase in PHASES],
+        ("t_total_s", pa.float64()),
+        ("attempts", pa.int64()),
+        ("result_dir", pa.string()),
+        ("worker", pa.string()),
+        ("run_id", pa.string()),
+        ("finished_utc", pa.string()),
+        ("settings_sha256", pa.string()),
+    ]
+)
+#: Columns that describe how and when a row was produced rather than what was found; they
+#: legitimately differ between two runs of the same batch.
+RUN_COLUMNS = ("worker", "run_id", "finished_utc", "attempts", "t_total_s") + tuple(
+    f"t_{phase}_s" for phase in PHASES
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs, hashes, settings
+# --------------------------------------------------------------------------------------------
+
+
+def _is_archive_name(path: Path) -> bool:
+    # Dot files include the temporary names of atomic writers in progress.
+    return path.suffix.lower() in ARCHIVE_SUFFIXES and not path.name.startswith(".")
+
+
+def expand_inputs(inputs: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Expand files, folders and glob patterns into a deterministic list of archive paths.
+
+    A file is taken as it is (whatever its name); a folder contributes every archive
+    (``*.h5``, ``*.hdf5``, ``*.hdf``, not hidden) below it, recursively, in sorted order; a
+    pattern with ``*``, ``?`` or ``[`` is globbed (``**`` recursive) and sorted. Inputs keep
+    their order, and a path named twice is kept once, at its first place. Paths are absolute.
+
+    Raises :class:`InputError` for an input that does not exist or matches no archive: in a
+    batch that runs for hours, a mistyped path is better refused at once.
+    """
+    seen: set[Path] = set()
+    out: list[Path] = []
+
+    def add(p: Path) -> None:
+        rp = p.resolve()
+        if rp not in seen:
+            seen.add(rp)
+            out.append(rp)
+
+    for raw in inputs:
+        text = os.fspath(raw)
+        p = Path(text).expanduser()
+        if p.is_file():
+            add(p)
+        elif p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.is_file() and _is_archive_name(q)
+                           and not any(part.startswith(".") for part in q.relative_to(p).parts))
+            if not found:
+                raise InputError(f"{p}: folder holds no scan archives (expected files ending in "
+                                 f"{', '.join(ARCHIVE_SUFFIXES)})")
+            for q in found:
+                add(q)
+        elif _glob.has_magic(text):
+            found = sorted(Path(m) for m in _glob.glob(os.path.expanduser(text), recursive=True))
+            found = [q for q in found if q.is_file() and not q.name.startswith(".")]
+            if not found:
+                raise InputError(f"{text}: pattern matches no files")
+            for q in found:
+                add(q)
+        else:
+            raise InputError(f"{text}: no such file or folder (expected a scan archive, a folder "
+                             "of archives or a glob pattern)")
+    return out
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _canonical(obj: Any) -> Any:
+    """JSON-ready form of parameters (pydantic models dumped, mappings sorted)."""
+    if hasattr(obj, "model_dump"):
+        return _canonical(obj.model_dump(mode="json"))
+    if isinstance(obj, Mapping):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    return obj
+
+
+def _task_name(task: Callable[..., Any]) -> str:
+    return f"{getattr(task, '__module__', '?')}.{getattr(task, '__qualname__', repr(task))}"
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchSettings:
+    """Everything a task needs besides the archive, self-contained so that remote workers need
+    neither the calibration file nor the CAD file on their own disks.
+
+    ``calibration`` is the ``calibration.json`` content; ``cad_bytes`` the CAD mesh file's bytes
+    (its type from ``cad_name``'s suffix); ``params`` maps stage name (``identify``,
+    ``calibration``, ``reconstruct``) to that stage's parameters (a dict); ``rust_threads``
+    bounds the Rust thread pool in each worker process (None: chosen by the runner).
+    """
+
+    calibration: dict[str, Any]
+    calibration_path: str
+    calibration_sha256: str
+    cad_bytes: bytes
+    cad_name: str
+    cad_sha256: str
+    params: dict[str, Any]
+    task_name: str
+    settings_sha256: str
+    rust_threads: int | None = None
+
+
+def make_settings(calibration: str | os.PathLike[str], cad: str | os.PathLike[str],
+                  params: Mapping[str, Any] | None = None,
+                  task: Callable[..., Any] | None = None) -> BatchSettings:
+    """Read the calibration and CAD files and fix the settings of a batch and their hash.
+
+    The settings hash covers the calibration file's content, the CAD file's content, the
+    parameters (canonical JSON), the task's qualified name and the cvrepair version: a record
+    made under other settings is never taken for done.
+    """
+    from cvrepair_rs import __version__
+
+    task = task or process_archive
+    cal_path, cad_path = Path(calibration), Path(cad)
+    for p, what in ((cal_path, "calibration file"), (cad_path, "CAD mesh file")):
+        if not p.is_file():
+            raise InputError(f"{p}: {what} not found")
+    calib = _load_calibration(cal_path)
+    cad_bytes = cad_path.read_bytes()
+    if not cad_bytes:
+        raise InputError(f"{cad_path}: CAD mesh file is empty")
+    canon_params = _canonical(dict(params or {}))
+    unknown = set(canon_params) - {"identify", "calibration", "reconstruct"}
+    if unknown:
+        raise InputError(f"batch params: unknown section(s) {sorted(unknown)}; expected "
+                         "'identify', 'calibration' or 'reconstruct'")
+    cal_hash = file_sha256(cal_path)
+    cad_hash = hashlib.sha256(cad_bytes).hexdigest()
+    fingerprint = json.dumps(
+        {"calibration_sha256": cal_hash, "cad_sha256": cad_hash, "params": canon_params,
+         "task": _task_name(task), "cvrepair": __version__},
+        sort_keys=True, separators=(",", ":"))
+    return BatchSettings(
+        calibration=calib, calibration_path=str(cal_path.resolve()), calibration_sha256=cal_hash,
+        cad_bytes=cad_bytes, cad_name=cad_path.name, cad_sha256=cad_hash,
+        params=canon_params, task_name=_task_name(task),
+        settings_sha256=hashlib.sha256(fingerprint.encode()).hexdigest())
+
+
+def _load_calibration(path: Path) -> dict[str, Any]:
+    try:
+        from cvrepair_rs.calibrate import load_calibration
+    except ImportError:  # calibration stage not built into this package (yet)
+        return read_json(path, "calibration file")
+    return load_calibration(path)
+
+
+# --------------------------------------------------------------------------------------------
+# The per-archive task
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class ArchiveResult:
+    """What a task reports about one archive; lengths mm, volumes mm^3, times s.
+
+    ``files`` maps a file name to its content (a JSON-able dict, or bytes) to be written into
+    the archive's result folder by the batch runner (which, unlike a remote worker, owns DIR).
+    ``timings`` maps phase names (``read``, ``reconstruct``, ``register``, ``identify``,
+    ``calibrate``) to seconds.
+    """
+
+    part_name: str = ""
+    kind: str = ""
+    action: str = ""
+    n_defects: int | None = None
+    n_excess: int | None = None
+    n_missing: int | None = None
+    total_volume_mm3: float | None = None
+    largest_volume_mm3: float | None = None
+    max_height_mm: float | None = None
+    max_depth_mm: float | None = None
+    registration_rmse_mm: float | None = None
+    registration_fitness: float | None = None
+    n_points: int | None = None
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    files: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+_MESH_CACHE: dict[str, Any] = {}
+
+
+def cad_mesh(settings: BatchSettings) -> Any:
+    """The CAD mesh (trimesh, part frame, mm) of the settings, loaded once per process."""
+    mesh = _MESH_CACHE.get(settings.cad_sha256)
+    if mesh is None:
+        import io as _io
+
+        import trimesh
+
+        suffix = Path(settings.cad_name).suffix.lstrip(".").lower() or "stl"
+        try:
+            mesh = trimesh.load(_io.BytesIO(settings.cad_bytes), file_type=suffix, force="mesh")
+        except Exception as exc:  # trimesh raises many types for a bad file
+            raise InputError(f"{settings.cad_name}: cannot read the CAD mesh ({exc})") from None
+        if len(getattr(mesh, "faces", ())) == 0:
+            raise InputError(f"{settings.cad_name}: CAD mesh has no faces")
+        _MESH_CACHE.clear()
+        _MESH_CACHE[settings.cad_sha256] = mesh
+    return mesh
+
+
+def is_calibration_scan(scan: Any, calibration: Mapping[str, Any] | None) -> bool:
+    """True when the archive is to be calibrated rather than inspected: a cross-section scan, or
+    a scan of the calibration's standard part."""
+    if scan.kind == "cross_section":
+        return True
+    standard = (calibration or {}).get("standard_part")
+    return bool(standard) and scan.part_name == standard
+
+
+def _defect_metrics(defects: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    excess = [d for d in defects if d.get("kind") == "excess"]
+    missing = [d for d in defects if d.get("kind") == "missing"]
+    volumes = [abs(float(d["volume_mm3"])) for d in defects]
+    return {
+        "n_defects": len(defects),
+        "n_excess": len(excess),
+        "n_missing": len(missing),
+        "total_volume_mm3": float(sum(volumes)),
+        "largest_volume_mm3": max(volumes) if volumes else 0.0,
+        "max_height_mm": max((abs(float(d["max_height_mm"])) for d in excess), default=0.0),
+        "max_depth_mm": max((abs(float(d["max_height_mm"])) for d in missing), default=0.0),
+    }
+
+
+def process_archive(path: str | os.PathLike[str], settings: BatchSettings) -> ArchiveResult:
+    """The real per-archive pipeline (the default task of :func:`run_batch`).
+
+    Reads the archive; a calibration scan (see :func:`is_calibration_scan`) is calibrated with
+    :func:`cvrepair_rs.calibrate.calibrate` and yields ``calibration.json``; any other archive
+    is reconstructed in the part frame with the calibration's poses, registered to the CAD
+    model and inspected with :func:`cvrepair_rs.identify.identify`, yielding ``defects.json``
+    (part frame, mm). Errors propagate; the runner turns them into a failed row.
+    """
+    from cvrepair_rs.archive import read_scan
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    scan = read_scan(path)
+    timings["read"] = time.perf_counter() - t0
+    params = settings.params
+    if is_calibration_scan(scan, settings.calibration):
+        from cvrepair_rs.calibrate import calibrate
+
+        radius = float(settings.calibration.get("radius_mm", 25.0))
+        t0 = time.perf_counter()
+        calib = calibrate([scan], radius_mm=radius, params=params.get("calibration"))
+        timings["calibrate"] = time.perf_counter() - t0
+        residuals = [m.get("residual_rms_mm") for m in calib.get("mounts", {}).values()]
+        residuals = [float(r) for r in residuals if r is not None]
+        return ArchiveResult(
+            part_name=scan.part_name, kind=scan.kind, action="calibrate",
+            registration_rmse_mm=max(residuals) if residuals else None,
+            timings=timings, files={"calibration.json": calib})
+
+    from cvrepair_rs.identify import identify
+
+    mesh = cad_mesh(settings)
+    t0 = time.perf_counter()
+    inspection = identify(scan, settings.calibration, mesh, params=params.get("identify"))
+    elapsed = time.perf_counter() - t0
+    phase_times = getattr(inspection, "timings", None) or {}
+    split = {k: float(phase_times[k]) for k in ("reconstruct", "register") if k in phase_times}
+    timings.update(split)
+    timings["identify"] = max(0.0, elapsed - sum(split.values()))
+    reg = inspection.registration or {}
+    cloud = getattr(inspection, "cloud", None)
+    return ArchiveResult(
+        part_name=scan.part_name, kind=scan.kind, action="identify",
+        registration_rmse_mm=_opt_float(reg.get("rmse_mm", reg.get("rmse"))),
+        registration_fitness=_opt_float(reg.get("fitness")),
+        n_points=None if cloud is None else int(len(cloud.points)),
+        timings=timings, files={"defects.json": inspection.to_json()},
+        **_defect_metrics(inspection.defects))
+
+
+def _opt_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+# --------------------------------------------------------------------------------------------
+# Running one job (worker side)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ArchiveJob:
+    """One archive to process: its absolute path, content hash, record key and result folder
+    name, the task to run, and which attempt this is."""
+
+    path: str
+    content_sha256: str
+    key: str
+    result_name: str
+    task: Callable[[str, BatchSettings], ArchiveResult]
+    attempt: int = 1
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def _worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+_THREADS_BOUND: int | None = None
+
+
+def bound_rust_threads(n: int | None) -> int:
+    """Bound the Rust (rayon) thread pool of this process to ``n`` threads, once.
+
+    ``None`` keeps ``RAYON_NUM_THREADS`` when set, else shares the machine's cores among the
+    threads of a Dask worker (or takes them all). Must run before the first Rust call of the
+    process, which is why the runners call it first thing in every worker.
+    """
+    global _THREADS_BOUND
+    if _THREADS_BOUND is None:
+        from cvrepair_rs import _native
+
+        if n is None and not os.environ.get("RAYON_NUM_THREADS"):
+            threads_here = 1
+            with contextlib.suppress(Exception):
+                from distributed import get_worker
+
+                threads_here = max(1, int(get_worker().state.nthreads))
+            n = max(1, _cores() // threads_here)
+        if n is not None:
+            _native.set_num_threads(int(n))
+        _THREADS_BOUND = _native.num_threads()
+    return _THREADS_BOUND
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def run_archive(job: ArchiveJob, settings: BatchSettings, run_id: str = "") -> dict[str, Any]:
+    """Run ``job.task`` on one archive and return ``{"record": row, "files": {...}}``.
+
+    Never raises for a bad archive: any exception becomes a failed row naming its type and
+    message, so the batch goes on. (KeyboardInterrupt and SystemExit still propagate.)
+    """
+    bound_rust_threads(settings.rust_threads)
+    t_start = time.perf_counter()
+    started = _utc_now()
+    files: dict[str, Any] = {}
+    try:
+        result = job.task(job.path, settings)
+        if not isinstance(result, ArchiveResult):
+            raise TypeError(f"task {_task_name(job.task)} returned {type(result).__name__}, "
+                            "expected ArchiveResult")
+        fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(ArchiveResult)
+                  if f.name not in ("timings", "files")}
+        fields.update(status="ok", error_type="", error="")
+        timings, files = result.timings, result.files
+    except Exception as exc:
+        fields = {"status": "failed", "error_type": type(exc).__name__,
+                  "error": str(exc) or type(exc).__name__,
+                  "traceback": "".join(traceback.format_exception(exc)[-6:])}
+        timings = {}
+    record = {
+        **_empty_row(),
+        **fields,
+        **{f"t_{k}_s": float(v) for k, v in timings.items() if k in PHASES},
+        "path": job.path,
+        "content_sha256": job.content_sha256,
+        "key": job.key,
+        "settings_sha256": settings.settings_sha256,
+        "result_dir": job.result_name,
+        "attempts": job.attempt,
+        "worker": _worker_id(),
+        "run_id": run_id,
+        "started_utc": started,
+        "t_total_s": time.perf_counter() - t_start,
+    }
+    return {"record": record, "files": files}
+
+
+def _empty_row() -> dict[str, Any]:
+    return {name: ("" if RESULT_SCHEMA.field(name).type == pa.string() else None)
+            for name in RESULT_SCHEMA.names}
+
+
+def _failed_output(job: ArchiveJob, settings: BatchSettings, run_id: str, error_type: str,
+                   error: str) -> dict[str, Any]:
+    record = {**_empty_row(), "path": job.path, "content_sha256": job.content_sha256,
+              "key": job.key, "settings_sha256": settings.settings_sha256,
+              "result_dir": job.result_name, "status": "failed", "error_type": error_type,
+              "error": error, "attempts": job.attempt, "run_id": run_id,
+              "started_utc": _utc_now()}
+    return {"record": record, "files": {}}
+
+
+# Local pool worker state: the settings arrive once per process through the initializer.
+_WORKER_SETTINGS: BatchSettings | None = None
+
+
+def _init_local_worker(settings: BatchSettings, rust_threads: int) -> None:
+    global _WORKER_SETTINGS
+    _WORKER_SETTINGS = settings
+    bound_rust_threads(rust_threads)
+
+
+def _run_local_job(job: ArchiveJob, run_id: str) -> dict[str, Any]:
+    assert _WORKER_SETTINGS is not None, "worker initializer did not run"
+    return run_archive(job, _WORKER_SETTINGS, run_id)
+
+
+def _identity(x: Any) -> Any:
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# Records and the table (runner side)
+# --------------------------------------------------------------------------------------------
+
+
+def _safe_name(stem: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._") or "archive"
+
+
+def _record_path(out_dir: Path, result_name: str) -> Path:
+    return out_dir / "archives" / result_name / "record.json"
+
+
+def _write_output(out_dir: Path, output: dict[str, Any]) -> dict[str, Any]:
+    """Write an archive's result files, then its record (last: the record means "done")."""
+    record = dict(output["record"])
+    folder = out_dir / "archives" / record["result_dir"]
+    t0 = time.perf_counter()
+    for name, content in output.get("files", {}).items():
+        if isinstance(content, (bytes, bytearray)):
+            with atomic_write(folder / name, "wb") as fh:
+                fh.write(content)
+        else:
+            write_json(folder / name, content)
+    record["t_write_s"] = time.perf_counter() - t0
+    record["finished_utc"] = _utc_now()
+    record["format"], record["version"] = RECORD_FORMAT, RECORD_VERSION
+    write_json(folder / "record.json", _finite(record))
+    return record
+
+
+def _finite(record: dict[str, Any]) -> dict[str, Any]:
+    # A NaN metric (e.g. from a custom task) must not make the record unwritable; it becomes
+    # null, which the table shows as missing.
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in record.items()}
+
+
+def read_records(out_dir: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """Every readable ``record.json`` under ``DIR/archives``, keyed by result folder name.
+
+    A record that is not valid JSON (impossible with atomic writes, but a user may edit) is
+    ignored, so its archive is redone.
+    """
+    records: dict[str, dict[str, Any]] = {}
+    base = Path(out_dir) / "archives"
+    if not base.is_dir():
+        return records
+    for p in sorted(base.glob("*/record.json")):
+        try:
+            rec = read_json(p, "batch record")
+        except CvRepairError:
+            continue
+        if rec.get("format") == RECORD_FORMAT:
+            records[p.parent.name] = rec
+    return records
+
+
+def records_table(records: Sequence[Mapping[str, Any]]) -> pa.Table:
+    """The result table (:data:`RESULT_SCHEMA`) of the given records, one row each, in order."""
+    columns = {name: [rec.get(name) for rec in records] for name in RESULT_SCHEMA.names}
+    return pa.table(columns, schema=RESULT_SCHEMA)
+
+
+def write_table(table: pa.Table, out_dir: Path) -> tuple[Path, Path]:
+    """Write the table as ``results.parquet`` and ``results.csv`` in ``out_dir``, atomically."""
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    parquet, csv = out_dir / "results.parquet", out_dir / "results.csv"
+    with atomic_path(parquet) as tmp:
+        pq.write_table(table, tmp)
+    with atomic_path(csv) as tmp:
+        pacsv.write_csv(table, tmp)
+    return parquet, csv
+
+
+@contextlib.contextmanager
+def _exclusive(out_dir: Path) -> Iterator[None]:
+    # Two batches writing the same records would race; the lock dies with its process, so a
+    # killed batch never blocks its rerun.
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / ".batch.lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(f"{out_dir}: another cvrepair batch is writing to this folder") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+# --------------------------------------------------------------------------------------------
+# Runners
+# --------------------------------------------------------------------------------------------
+
+
+def _run_inline(jobs: Sequence[ArchiveJob], settings: BatchSettings, run_id: str,
+                on_output: Callable[[ArchiveJob, dict[str, Any]], None], **_: Any) -> None:
+    for job in jobs:
+        on_output(job, run_archive(job, settings, run_id))
+
+
+def _run_local(jobs: Sequence[ArchiveJob], settings: BatchSettings, run_id: str,
+               on_output: Callable[[ArchiveJob, dict[str, Any]], None], *, workers: int,
+               rust_threads: int, max_attempts: int) -> None:
+    """Process pool with at most ``workers`` jobs in flight (so every job in flight is running).
+
+    When a worker process dies (killed, out of memory, crashed) the pool breaks and every job in
+    flight fails with it, the guilty one and its innocent neighbours alike. They are resubmitted
+    to a fresh pool as *suspects*, each run alone, so that a further death is attributable: a
+    job is recorded as failed (``WorkerLost``) only when its worker died while it ran alone and
+    it has had ``max_attempts`` attempts.
+    """
+    pending: deque[ArchiveJob] = deque(jobs)
+    suspects: set[str] = set()
+    # Never fork a process whose Rust thread pool may already be running (its threads would not
+    # survive the fork): workers come from a fresh forkserver (or spawn).
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    ctx = multiprocessing.get_context(method)
+    while pending:
+        broken = False
+        crowd: int | None = None
+        inflight: dict[cf.Future[dict[str, Any]], ArchiveJob] = {}
+        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                      initializer=_init_local_worker,
+                                      initargs=(settings, rust_threads))
+        try:
+            while pending or inflight:
+                while pending and not broken and len(inflight) < workers:
+                    solo = pending[0].key in suspects
+                    if (solo and inflight) or any(j.key in suspects for j in inflight.values()):
+                        break
+                    job = pending.popleft()
+                    try:
+                        inflight[pool.submit(_run_local_job, job, run_id)] = job
+                    except cf.process.BrokenProcessPool:
+                        pending.appendleft(job)
+                        broken = True
+                if not inflight:
+                    break
+                n_running = len(inflight)
+                done, _ = cf.wait(inflight, return_when=cf.FIRST_COMPLETED)
+                retry: list[ArchiveJob] = []
+                for fut in done:
+                    job = inflight.pop(fut)
+                    try:
+                        output = fut.result()
+                    except cf.process.BrokenProcessPool:
+                        if crowd is None:  # jobs in flight when the pool broke
+                            crowd = n_running
+                        broken = True
+                        alone = crowd == 1
+                        if alone and job.attempt >= max_attempts:
+                            on_output(job, _failed_output(
+                                job, settings, run_id, "WorkerLost",
+                                f"the worker process died {job.attempt} times while processing "
+                                f"{job.path}"))
+                        else:
+                            suspects.add(job.key)
+                            retry.append(dataclasses.replace(job, attempt=job.attempt + 1))
+                        continue
+                    except Exception as exc:  # e.g. a result that cannot be unpickled
+                        output = _failed_output(job, settings, run_id, type(exc).__name__, str(exc))
+                    on_output(job, output)
+                pending.extendleft(reversed(retry))
+                if broken and not inflight:
+                    break
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_dask(jobs: Sequence[ArchiveJob], settings: BatchSettings, run_id: str,
+              on_output: Callable[[ArchiveJob, dict[str, Any]], None], *, scheduler: Any,
+              max_attempts: int) -> None:
+    """Same tasks on a Dask distributed cluster; each result is written as it arrives.
+
+    A worker that dies mid-task has its tasks rescheduled by the scheduler (up to its
+    ``distributed.scheduler.allowed-failures``); ``retries`` covers failures outside the task
+    body. A task that still fails becomes a failed row.
+    """
+    from distributed import Client, as_completed
+
+    own_client = not isinstance(scheduler, Client)
+    client = Client(scheduler) if own_client else scheduler
+    try:
+        # A task (not scattered data): if every worker holding it dies, the scheduler recomputes
+        # it from the graph instead of failing the batch.
+        settings_future = client.submit(_identity, settings, pure=False,
+                                        key=f"cvrepair-batch-settings-{run_id}")
+        futures = client.map(run_archive, list(jobs), settings=settings_future, run_id=run_id,
+                             key=[f"cvrepair-batch-{run_id}-{i}" for i in range(len(jobs))],
+                             pure=False, retries=max(0, max_attempts - 1))
+        by_key = {fut.key: job for fut, job in zip(futures, jobs, strict=True)}
+        for fut in as_completed(futures):
+            job = by_key[fut.key]
+            try:
+                output = fut.result()
+            except Exception as exc:  # KilledWorker after repeated deaths, lost connection ...
+                output = _failed_output(job, settings, run_id, type(exc).__name__, str(exc))
+            on_output(job, output)
+            fut.release()
+        settings_future.release()
+    finally:
+        if own_client:
+            client.close()
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn,
+                               TextColumn, TimeElapsedColumn, TimeRemainingColumn)
+    from rich.text import Text
+
+    class RateColumn(ProgressColumn):
+        def render(self, task: Any) -> Text:
+            speed = task.finished_speed or task.speed
+            return Text("-- archives/min" if speed is None else f"{speed * 60:.1f} archives/min")
+
+    return Progress(TextColumn("[bold]batch"), BarColumn(), MofNCompleteColumn(), RateColumn(),
+                    TextColumn("[red]{task.fields[failed]} failed"), TimeElapsedColumn(),
+                    TextColumn("ETA"), TimeRemainingColumn(), disable=not enabled, transient=False)
+
+
+def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os.PathLike[str],
+              cad: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+              workers: int | None = None, scheduler: Any = None,
+              params: Mapping[str, Any] | None = None,
+              task: Callable[[str, BatchSettings], ArchiveResult] | None = None,
+              rust_threads: int | None = None, max_attempts: int = 3,
+              retry_failed: bool = False, progress: bool = False) -> pa.Table:
+    """Process every archive of ``inputs``; return the result table (one row per archive).
+
+    ``calibration`` is a ``calibration.json``, ``cad`` the part's CAD mesh (STL/OBJ/PLY, mm,
+    part frame). Results go to ``out_dir``: per archive ``archives/<name>/`` with
+    ``defects.json`` (or ``calibration.json``) and ``record.json``; the table as
+    ``results.parquet`` and ``results.csv``, rows in input order (:data:`RESULT_SCHEMA`).
+
+    Execution: ``scheduler`` (``tcp://host:port`` or a ``distributed.Client``) runs the tasks on
+    a Dask cluster; otherwise a local pool of ``workers`` processes (default: one per core;
+    ``0`` runs in this process), each with a Rust pool of ``rust_threads`` threads (default:
+    cores // workers), so the two levels never oversubscribe the machine.
+
+    Nothing is lost: a bad archive gives a failed row and the batch goes on; every finished
+    archive is recorded atomically at once; archives already recorded under the same content
+    and settings hash are skipped (failed ones too, unless ``retry_failed``, except failures of
+    the machinery such as a lost worker, which are always retried); a job whose worker process
+    died is retried up to ``max_attempts`` attempts in all.
+
+    ``task`` replaces the per-archive function (default :func:`process_archive`, the real
+    pipeline); it is called as ``task(path, settings)`` in a worker and must return an
+    :class:`ArchiveResult`. ``params`` maps ``identify`` / ``calibration`` / ``reconstruct`` to
+    those stages' parameters.
+    """
+    task = task or process_archive
+    if max_attempts < 1:
+        raise InputError(f"max_attempts must be >= 1, got {max_attempts}")
+    if workers is not None and workers < 0:
+        raise InputError(f"workers must be >= 0, got {workers}")
+    if rust_threads is not None and rust_threads < 1:
+        raise InputError(f"rust_threads must be >= 1, got {rust_threads}")
+    out = Path(out_dir).resolve()
+    paths = expand_inputs(inputs)
+    settings = make_settings(calibration, cad, params, task)
+    n_workers = _cores() if workers is None else workers
+    if scheduler is None:
+        threads = rust_threads or max(1, _cores() // max(1, n_workers))
+    else:
+        threads = rust_threads
+    settings = dataclasses.replace(settings, rust_threads=threads)
+    run_id = f"{_dt.datetime.now(_dt.UTC):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
+
+    with _exclusive(out):
+        existing = read_records(out)
+        by_key = {r["key"]: (name, r) for name, r in existing.items()
+                  if r.get("key") and r.get("settings_sha256") == settings.settings_sha256}
+        row_names: list[str] = []  # the result folder of each input, in input order
+        todo: list[ArchiveJob] = []
+        queued: set[str] = set()
+        for p in paths:
+            stem = _safe_name(p.stem)
+            try:
+                content = file_sha256(p)
+            except OSError as exc:
+                # Unreadable: a failed row now, and retried on every rerun (no content key).
+                name = f"{stem}-unreadable-{hashlib.sha256(str(p).encode()).hexdigest()[:12]}"
+                job = ArchiveJob(str(p), "", "", name, task)
+                _write_output(out, _failed_output(job, settings, run_id, type(exc).__name__,
+                                                  f"{p}: cannot read the archive ({exc})"))
+                row_names.append(name)
+                continue
+            key = f"{content[:32]}-{settings.settings_sha256[:16]}"
+            hit = by_key.get(key)
+            if hit is not None and _counts_as_done(hit[1], retry_failed):
+                row_names.append(hit[0])
+                continue
+            name = hit[0] if hit is not None else f"{stem}-{key[:12]}{key[32:41]}"
+            row_names.append(name)
+            if key not in queued:  # the same bytes under two names are processed once
+                queued.add(key)
+                todo.append(ArchiveJob(str(p), content, key, name, task))
+                by_key[key] = (name, {})
+
+        _write_manifest(out, settings, run_id, len(paths), len(todo))
+        with _progress(len(todo), progress) as bar:
+            bar_task = bar.add_task("batch", total=len(todo), failed=0)
+            failed = 0
+
+            def on_output(job: ArchiveJob, output: dict[str, Any]) -> None:
+                nonlocal failed
+                record = _write_output(out, output)
+                failed += record["status"] != "ok"
+                bar.update(bar_task, advance=1, failed=failed)
+
+            if not todo:
+                pass
+            elif scheduler is not None:
+                _run_dask(todo, settings, run_id, on_output, scheduler=scheduler,
+                          max_attempts=max_attempts)
+            elif n_workers == 0:
+                bound_rust_threads(rust_threads)
+                _run_inline(todo, settings, run_id, on_output)
+            else:
+                _run_local(todo, settings, run_id, on_output, workers=min(n_workers, len(todo)),
+                           rust_threads=threads, max_attempts=max_attempts)
+
+        records = read_records(out)
+        rows = []
+        for p, name in zip(paths, row_names, strict=True):
+            rec = dict(records[name])
+            rec["path"] = str(p)  # identical bytes under two names share one record
+            rows.append(rec)
+        table = records_table(rows)
+        write_table(table, out)
+        _write_manifest(out, settings, run_id, len(paths), len(todo), finished=True)
+    return table
+
+
+def _counts_as_done(record: Mapping[str, Any], retry_failed: bool) -> bool:
+    if record.get("status") == "ok":
+        return True
+    return not retry_failed and record.get("error_type") not in TRANSIENT_ERRORS
+
+
+def _write_manifest(out: Path, settings: BatchSettings, run_id: str, n_inputs: int, n_todo: int,
+                    finished: bool = False) -> None:
+    path = out / "batch.json"
+    try:
+        manifest = read_json(path, "batch manifest")
+    except CvRepairError:
+        manifest = {}
+    runs = [r for r in manifest.get("runs", []) if r.get("run_id") != run_id]
+    runs.append({"run_id": run_id, "archives": n_inputs, "processed": n_todo,
+                 "finished": finished, "at_utc": _utc_now()})
+    manifest = {
+        "format": "cvrepair.batch", "version": 1,
+        "calibration": settings.calibration_path, "calibration_sha256": settings.calibration_sha256,
+        "cad": settings.cad_name, "cad_sha256": settings.cad_sha256, "params": settings.params,
+        "task": settings.task_name, "settings_sha256": settings.settings_sha256, "runs": runs,
+    }
+    write_json(path, manifest)
