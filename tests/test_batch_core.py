@@ -322,3 +322,22 @@ def test_bad_arguments_are_refused(archives, cell, tmp_path) -> None:
                   params={"idenitfy": {}})
     with pytest.raises(InputError, match="workers must be >= 0"):
         run_batch([archives], **cell, out_dir=tmp_path / "o", task=count_points, workers=-1)
+
+
+@pytest.mark.slow
+def test_dask_worker_killed_midtask_is_rescheduled(archives, cell, tmp_path) -> None:
+    distributed = pytest.importorskip("distributed")
+    (archives / "part_02.h5").rename(archives / "part_02_victim.h5")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  protocol="tcp", host="127.0.0.1", dashboard_address=None,
+                                  silence_logs=50) as lc:
+        table = run_batch([archives], **cell, out_dir=tmp_path / "dask", task=kill_once,
+                          scheduler=lc.scheduler_address)
+    rows = {Path(r["path"]).name: r for r in table.to_pylist()}
+    assert (archives / "part_02_victim.h5.killed").exists()  # the worker process really died
+    victim = rows["part_02_victim.h5"]
+    assert victim["status"] == "ok"
+    assert victim["n_points"] == expected_points(archives / "part_02_victim.h5")
+    assert sum(r["status"] == "ok" for r in rows.values()) == 6
+    pids = {r["worker"] for r in rows.values()}
+    assert len(pids) >= 2, "the nanny should have restarted the worker in a new process"

@@ -1,7 +1,82 @@
-"""`cvrepair batch` (under construction)."""
+"""`cvrepair batch`: inspect (or calibrate) many scan archives, locally or on a Dask cluster."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
+
+from cvrepair_rs.commands._common import console, user_errors
+
+
+def _load_params(path: Path | None) -> dict:
+    """Stage parameters for the batch from a JSON or TOML file with sections ``identify``,
+    ``calibration`` and/or ``reconstruct``."""
+    if path is None:
+        return {}
+    from cvrepair_rs.errors import ConfigError
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the parameter file ({exc})") from None
+    try:
+        if path.suffix.lower() == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        else:
+            import json
+
+            data = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not valid {path.suffix.lstrip('.').upper() or 'JSON'} ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a table/object of sections at the top level")
+    return {k: v for k, v in data.items() if k in ("identify", "calibration", "reconstruct")}
+
+
+def batch(
+    inputs: Annotated[list[str], typer.Argument(help="Scan archives, folders (searched recursively for *.h5) or glob patterns.")],
+    calibration: Annotated[Path, typer.Option("--calibration", help="calibration.json of the cell.")],
+    cad: Annotated[Path, typer.Option("--cad", help="CAD mesh of the part (STL/OBJ/PLY, mm, part frame).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder: results.parquet, results.csv, archives/<name>/.")],
+    workers: Annotated[Optional[int], typer.Option("--workers", help="Local worker processes (default: one per core; 0 = in this process).")] = None,
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Run on a Dask cluster, e.g. tcp://HOST:8786.")] = None,
+    params: Annotated[Optional[Path], typer.Option("--params", help="JSON/TOML file of stage parameters: sections identify, calibration, reconstruct.")] = None,
+    rust_threads: Annotated[Optional[int], typer.Option("--rust-threads", help="Rust threads per worker (default: cores / workers).")] = None,
+    retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Redo archives that failed in an earlier run.")] = False,
+    max_attempts: Annotated[int, typer.Option("--max-attempts", help="Attempts per archive when its worker process dies.")] = 3,
+) -> None:
+    """Reconstruct, register and inspect every archive (calibrate the calibration scans).
+
+    One row per archive in OUT/results.parquet and OUT/results.csv, defects.json per archive.
+
+    Rerun with the same arguments to finish an interrupted batch: archives already done (same content, same settings) are skipped.
+
+    Exit status: 0 every archive ok, 1 some failed (see the error column), 2 bad arguments.
+    """
+    from cvrepair_rs.batch import run_batch
+
+    with user_errors():
+        table = run_batch(inputs, calibration=calibration, cad=cad, out_dir=out, workers=workers,
+                          scheduler=scheduler, params=_load_params(params),
+                          rust_threads=rust_threads, retry_failed=retry_failed,
+                          max_attempts=max_attempts, progress=True)
+    status = table.column("status").to_pylist()
+    failed = [(p, e) for p, s, e in zip(table.column("path").to_pylist(), status,
+                                        table.column("error").to_pylist(), strict=True) if s != "ok"]
+    console.print(f"{len(status)} archives: {len(status) - len(failed)} ok, {len(failed)} failed; "
+                  f"table in {out / 'results.parquet'} and {out / 'results.csv'}", highlight=False)
+    for path, error in failed[:20]:
+        console.print(f"  [red]failed[/] {path}: {error}", highlight=False)
+    if len(failed) > 20:
+        console.print(f"  ... and {len(failed) - 20} more", highlight=False)
+    if failed:
+        raise typer.Exit(code=1)
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's command(s) to the CLI app."""
+    app.command("batch")(batch)

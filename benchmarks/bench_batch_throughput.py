@@ -1,0 +1,129 @@
+"""Batch throughput: archives per minute with 1 and 2 local workers against a plain Python loop
+calling the same functions, and the share of time spent in I/O, Rust and Python.
+
+    python benchmarks/bench_batch_throughput.py [--archives 8] [--preset paper]
+
+The archives are simulated clay-lump pipes (different seeds), inspected against the pipe CAD
+with a calibration computed from the simulated calibration scans. The plain loop runs in this
+process with the Rust pool at its default size (all cores); the batch runs with
+``workers`` processes and ``cores // workers`` Rust threads each. The time split comes from
+cProfile over the plain loop: "Rust" is the time inside calls into ``cvrepair_rs._native``
+(self time of those built-ins), "I/O" the time in ``read_scan`` and in writing ``defects.json``,
+"Python" the rest (cProfile's own overhead lands there, so it is an upper bound).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+
+def make_archives(root: Path, n: int, preset: str) -> tuple[list[Path], Path, Path]:
+    """n clay-lump archives (seeds 0..n-1), a calibration.json and the pipe CAD."""
+    from cvrepair_rs.archive import read_scan
+    from cvrepair_rs.calibrate import calibrate, write_calibration
+    from cvrepair_rs.sim import simulate
+
+    cal_files = simulate("calibration", root / "cal", seed=0, preset=preset)
+    scans = [read_scan(cal_files[k]) for k in sorted(cal_files) if str(cal_files[k]).endswith(".h5")]
+    calib = calibrate(scans)
+    write_calibration(root / "calibration.json", calib)
+    archives = []
+    cad = None
+    for seed in range(n):
+        files = simulate("clay_lump", root / f"sim{seed}", seed=seed, preset=preset)
+        h5 = next(Path(p) for p in files.values() if str(p).endswith(".h5"))
+        dst = root / "scans" / f"clay_lump_{seed:03d}.h5"
+        dst.parent.mkdir(exist_ok=True)
+        shutil.copy(h5, dst)
+        archives.append(dst)
+        cad = cad or next(Path(p) for p in files.values() if str(p).endswith(".stl"))
+    assert cad is not None
+    return archives, root / "calibration.json", cad
+
+
+def plain_loop(archives: list[Path], calibration: Path, cad: Path, out: Path) -> float:
+    """The same functions, called one archive after another in this process; seconds."""
+    import trimesh
+
+    from cvrepair_rs.archive import read_scan
+    from cvrepair_rs.calibrate import load_calibration
+    from cvrepair_rs.identify import identify
+    from cvrepair_rs.io import write_json
+
+    t0 = time.perf_counter()
+    calib = load_calibration(calibration)
+    mesh = trimesh.load(cad, force="mesh")
+    for p in archives:
+        inspection = identify(read_scan(p), calib, mesh)
+        write_json(out / p.stem / "defects.json", inspection.to_json())
+    return time.perf_counter() - t0
+
+
+def time_split(archives: list[Path], calibration: Path, cad: Path, out: Path) -> dict[str, float]:
+    profiler = cProfile.Profile()
+    profiler.enable()
+    total = plain_loop(archives, calibration, cad, out)
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
+    rust = sum(tt for (_f, _l, name), (_cc, _nc, tt, _ct, _) in stats.items() if "_native" in name)
+    io = sum(ct for (f, _l, name), (_cc, _nc, _tt, ct, _) in stats.items()
+             if (name == "read_scan" and f.endswith("archive.py"))
+             or (name == "write_json" and f.endswith("io.py")))
+    return {"total": total, "io": io, "rust": rust, "python": max(0.0, total - io - rust)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--archives", type=int, default=8)
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the data in this folder")
+    args = ap.parse_args()
+
+    from cvrepair_rs.batch import run_batch
+
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench_batch_"))
+    root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    archives, calibration, cad = make_archives(root, args.archives, args.preset)
+    size_mb = sum(p.stat().st_size for p in archives) / len(archives) / 1e6
+    print(f"{len(archives)} archives ({size_mb:.1f} MB each, preset {args.preset}) made in "
+          f"{time.perf_counter() - t0:.1f} s; {os.cpu_count()} cores")
+
+    loop_s = plain_loop(archives, calibration, cad, root / "loop")
+    rate_loop = len(archives) / loop_s * 60
+    print(f"plain Python loop (in process, Rust pool on all cores): {loop_s:6.2f} s  "
+          f"{rate_loop:6.1f} archives/min")
+    for workers in (1, 2):
+        out = root / f"batch{workers}"
+        t0 = time.perf_counter()
+        table = run_batch([root / "scans"], calibration=calibration, cad=cad, out_dir=out,
+                          workers=workers)
+        wall = time.perf_counter() - t0
+        ok = sum(s == "ok" for s in table.column("status").to_pylist())
+        rate = len(archives) / wall * 60
+        phases = {c: sum(v for v in table.column(c).to_pylist() if v is not None)
+                  for c in table.column_names if c.startswith("t_") and c != "t_total_s"}
+        busy = sum(phases.values()) or 1.0
+        split = ", ".join(f"{c[2:-2]} {v / busy:4.0%}" for c, v in phases.items() if v > 0)
+        print(f"batch --workers {workers} (Rust threads {max(1, (os.cpu_count() or 1) // workers)}"
+              f" each): {wall:6.2f} s  {rate:6.1f} archives/min  ratio to loop "
+              f"{rate / rate_loop:4.2f}  ({ok}/{len(archives)} ok; phases: {split})")
+
+    split = time_split(archives, calibration, cad, root / "profiled")
+    total = split["total"]
+    print(f"time split of the plain loop under cProfile ({total:.2f} s): I/O "
+          f"{split['io'] / total:4.0%}, Rust {split['rust'] / total:4.0%}, Python "
+          f"{split['python'] / total:4.0%}")
+    if args.keep is None:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
