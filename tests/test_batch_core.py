@@ -71,6 +71,15 @@ def count_points(path: str, settings: BatchSettings) -> ArchiveResult:
         files={"defects.json": {"frame": "part", "defects": defects}})
 
 
+def report_threads(path: str, settings: BatchSettings) -> ArchiveResult:
+    """Stand-in task recording the size of its process's Rust thread pool."""
+    from cvrepair_rs import _native
+
+    time.sleep(0.05)  # long enough for both workers to take a share of the archives
+    return ArchiveResult(files={"threads.json": {"rust_threads": _native.num_threads(),
+                                                 "pid": os.getpid()}})
+
+
 def kill_once(path: str, settings: BatchSettings) -> ArchiveResult:
     """Stand-in task whose worker process is SIGKILLed the first time it meets a 'victim'."""
     marker = Path(path + ".killed")
@@ -184,6 +193,19 @@ def test_bad_archives_become_failed_rows_and_the_batch_goes_on(archives, cell, t
     assert len(read_records(out)) == 9
     # worker processes, not this one, did the work
     assert {r["worker"].split(":")[1] for r in rows.values()} - {str(os.getpid())}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_workers_times_rust_threads_never_exceeds_the_cores(archives, cell, tmp_path,
+                                                            workers) -> None:
+    out = tmp_path / "out"
+    table = run_batch([archives], **cell, out_dir=out, workers=workers, task=report_threads)
+    reports = [json.loads((out / "archives" / d / "threads.json").read_text())
+               for d in table.column("result_dir").to_pylist()]
+    cores = len(os.sched_getaffinity(0))
+    assert {r["rust_threads"] for r in reports} == {max(1, cores // workers)}
+    assert len({r["pid"] for r in reports}) == workers
+    assert os.getpid() not in {r["pid"] for r in reports}
 
 
 def test_rerun_skips_done_and_settings_change_redoes(archives, cell, tmp_path) -> None:
