@@ -363,3 +363,27 @@ def test_dask_worker_killed_midtask_is_rescheduled(archives, cell, tmp_path) -> 
     assert sum(r["status"] == "ok" for r in rows.values()) == 6
     pids = {r["worker"] for r in rows.values()}
     assert len(pids) >= 2, "the nanny should have restarted the worker in a new process"
+
+
+def test_unreadable_archive_is_a_failed_row_retried_on_rerun(archives, cell, tmp_path,
+                                                           monkeypatch) -> None:
+    import cvrepair_rs.batch as batch
+
+    real_hash = batch.file_sha256
+
+    def flaky_hash(path):
+        if Path(path).name == "part_03.h5":
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_hash(path)
+
+    monkeypatch.setattr(batch, "file_sha256", flaky_hash)
+    out = tmp_path / "out"
+    first = run_batch([archives], **cell, out_dir=out, workers=0, task=count_points)
+    row = [r for r in first.to_pylist() if r["path"].endswith("part_03.h5")][0]
+    assert row["status"] == "failed" and row["error_type"] == "PermissionError"
+    assert "part_03.h5: cannot read the archive" in row["error"] and row["content_sha256"] == ""
+    monkeypatch.setattr(batch, "file_sha256", real_hash)  # the file became readable
+    second = run_batch([archives], **cell, out_dir=out, workers=0, task=count_points)
+    row = [r for r in second.to_pylist() if r["path"].endswith("part_03.h5")][0]
+    assert row["status"] == "ok" and row["n_points"] == expected_points(archives / "part_03.h5")
+    assert len(second) == len(first) == 9

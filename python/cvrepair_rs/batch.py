@@ -809,11 +809,10 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
         row_names: list[str] = []  # the result folder of each input, in input order
         todo: list[ArchiveJob] = []
         queued: set[str] = set()
-        for p in paths:
+        for p, content in zip(paths, _hash_all(paths), strict=True):
             stem = _safe_name(p.stem)
-            try:
-                content = file_sha256(p)
-            except OSError as exc:
+            if isinstance(content, OSError):
+                exc = content
                 # Unreadable: a failed row now, and retried on every rerun (no content key).
                 name = f"{stem}-unreadable-{hashlib.sha256(str(p).encode()).hexdigest()[:12]}"
                 job = ArchiveJob(str(p), "", "", name, task)
@@ -866,6 +865,19 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
         write_table(table, out)
         _write_manifest(out, settings, run_id, len(paths), len(todo), finished=True)
     return table
+
+
+def _hash_all(paths: Sequence[Path]) -> list[str | OSError]:
+    """Content hashes of all inputs (or the error reading each); hashlib releases the GIL on
+    large blocks, so a few threads overlap the reads of many archives."""
+    def one(p: Path) -> str | OSError:
+        try:
+            return file_sha256(p)
+        except OSError as exc:
+            return exc
+
+    with cf.ThreadPoolExecutor(max_workers=4) as pool:
+        return list(pool.map(one, paths))
 
 
 def _counts_as_done(record: Mapping[str, Any], retry_failed: bool) -> bool:

@@ -60,10 +60,16 @@ def batch(
     from cvrepair_rs.batch import run_batch
 
     with user_errors():
-        table = run_batch(inputs, calibration=calibration, cad=cad, out_dir=out, workers=workers,
-                          scheduler=scheduler, params=_load_params(params),
-                          rust_threads=rust_threads, retry_failed=retry_failed,
-                          max_attempts=max_attempts, progress=True)
+        try:
+            table = run_batch(inputs, calibration=calibration, cad=cad, out_dir=out,
+                              workers=workers, scheduler=scheduler, params=_load_params(params),
+                              rust_threads=rust_threads, retry_failed=retry_failed,
+                              max_attempts=max_attempts, progress=True)
+        except KeyboardInterrupt:
+            console.print("interrupted: finished archives are recorded in "
+                          f"{out / 'archives'}; rerun the same command to finish the batch",
+                          highlight=False)
+            raise typer.Exit(code=130) from None
     status = table.column("status").to_pylist()
     failed = [(p, e) for p, s, e in zip(table.column("path").to_pylist(), status,
                                         table.column("error").to_pylist(), strict=True) if s != "ok"]
