@@ -1,1 +1,587 @@
-//! (module under construction)
+//! Scan artefact filters: spikes and mixed pixels along profiles, statistical outliers, voxel
+//! downsampling, and normals by k-NN PCA. All parallel (rayon), all deterministic.
+//!
+//! ## Spikes and mixed pixels along a profile ([`spike_mask`])
+//! A line scanner returns spikes at sharp edges and steps: isolated points far from the surface,
+//! and *mixed pixels* at a depth step, whose depth lies between the two surfaces. Neither has
+//! support from its neighbours on **either** side, while every true surface point, including the
+//! last point before a step or an edge, lies on the local line of the points on at least one side.
+//!
+//! For profile point `q = (x_j, z_j)` (laser frame, mm), take the nearest `w` valid points on the
+//! left and the nearest `w` on the right (within `max_index_span` columns of `j`). Each side is
+//! fitted with a total-least-squares line (the principal axis of the side's points: centroid
+//! `m`, scatter `S = sum (p - m)(p - m)^T` with eigenvalues `l_max >= l_min`, direction `t` and
+//! normal `n`). The fit is *robust to one bad neighbour*: when the side's points do not all lie
+//! within the base threshold `tau = max(k_sigma * noise_mm, floor_mm)` of the full fit, each
+//! leave-one-out subset is fitted and the most consistent (smallest `l_min`) is used if it is
+//! consistent; an inconsistent side (one that straddles a step) gives no support.
+//!
+//! The side supports `q` when the perpendicular residual `r = |n . (q - m)|` satisfies
+//! `r <= max(k_sigma * noise_mm * sqrt(1 + 1/n_side + d^2 / l_max), floor_mm)`, where
+//! `d = t . (q - m)`: the square root is the standard error of a point extrapolated from a
+//! least-squares line (`sigma^2 (1/n + d^2/Sxx)`) combined with the noise of `q` itself, so the
+//! test keeps its false-rejection rate as `q` moves away from the side's centroid. A point is kept
+//! when at least one side supports it. A point with fewer than 2 valid neighbours on both sides
+//! cannot be verified and is removed (a lone return inside a dropout is almost always spurious).
+//!
+//! ## Statistical outliers ([`statistical_outliers`])
+//! `d_i` = mean distance of point i to its `k` nearest other points; with `mu`, `sigma` the mean
+//! and standard deviation of all `d_i`, point i is an outlier when `d_i > mu + std_ratio * sigma`.
+//!
+//! ## Voxel grid ([`voxel_downsample`])
+//! Voxels are the cubes `[a h, (a + 1) h) x [b h, ..) x [c h, ..)` of edge `h` aligned to the
+//! frame's origin (so two clouds in the same frame share voxels). Each occupied voxel is
+//! represented by its point nearest the voxel's centroid (ties: the lowest index); indices are
+//! returned in increasing order, so the result is independent of thread count.
+//!
+//! ## Normals ([`estimate_normals`])
+//! The normal of point i is the eigenvector of the smallest eigenvalue of the covariance of its
+//! `k` nearest points (itself included), flipped to point toward its viewpoint `v_i` (the
+//! scanner position in the cloud's frame): `n . (v_i - p_i) >= 0`. The surface variation
+//! `l_min / (l_0 + l_1 + l_2)` (0 on a plane, 1/3 for isotropic scatter) is returned beside it.
+//! When all neighbours coincide the normal is undefined; it is then taken as the unit direction
+//! to the viewpoint, with variation 0.
+
+use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::knn::KdTree;
+
+// ---------------------------------------------------------------------------------------------
+// spikes and mixed pixels
+
+/// Parameters of [`spike_mask`] (lengths in mm in the laser frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpikeParams {
+    /// Valid neighbours used on each side (>= 2).
+    pub window: usize,
+    /// Standard deviation of the depth noise (include quantization, `q / sqrt(12)`), mm.
+    pub noise_mm: f64,
+    /// Residual threshold in standard errors.
+    pub k_sigma: f64,
+    /// Residual always accepted, mm (covers model error of a line on curved surfaces).
+    pub floor_mm: f64,
+    /// Neighbours farther than this many columns from the point are ignored (dropout gaps).
+    pub max_index_span: usize,
+}
+
+impl Default for SpikeParams {
+    fn default() -> Self {
+        SpikeParams { window: 4, noise_mm: 0.05, k_sigma: 4.0, floor_mm: 0.05, max_index_span: 12 }
+    }
+}
+
+impl SpikeParams {
+    fn validate(&self) -> Result<()> {
+        if self.window < 2 {
+            return Err(Error::input(format!("window = {}; expected >= 2 neighbours per side", self.window)));
+        }
+        for (name, v) in [("noise_mm", self.noise_mm), ("k_sigma", self.k_sigma), ("floor_mm", self.floor_mm)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::input(format!("{name} = {v}; expected a finite value >= 0")));
+            }
+        }
+        if self.noise_mm * self.k_sigma == 0.0 && self.floor_mm == 0.0 {
+            return Err(Error::input("noise_mm * k_sigma and floor_mm are both 0; expected a positive threshold"));
+        }
+        if self.max_index_span < self.window {
+            return Err(Error::input(format!(
+                "max_index_span = {} < window = {}; expected a span of at least the window",
+                self.max_index_span, self.window
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Running sums of 2-D points, so leave-one-out fits are a subtraction away.
+#[derive(Clone, Copy, Default)]
+struct Sums {
+    n: f64,
+    x: f64,
+    z: f64,
+    xx: f64,
+    xz: f64,
+    zz: f64,
+}
+
+impl Sums {
+    fn add(&mut self, p: (f64, f64), sign: f64) {
+        self.n += sign;
+        self.x += sign * p.0;
+        self.z += sign * p.1;
+        self.xx += sign * p.0 * p.0;
+        self.xz += sign * p.0 * p.1;
+        self.zz += sign * p.1 * p.1;
+    }
+}
+
+/// Total-least-squares line of a few 2-D points.
+struct Line {
+    n: f64,
+    mean: (f64, f64),
+    dir: (f64, f64),
+    l_max: f64,
+    l_min: f64,
+}
+
+impl Line {
+    /// Fit from points directly (centred sums: accurate for coordinates of hundreds of mm).
+    fn fit(points: &[(f64, f64)], skip: Option<usize>, origin: (f64, f64)) -> Line {
+        let mut s = Sums::default();
+        for (i, p) in points.iter().enumerate() {
+            if Some(i) != skip {
+                s.add((p.0 - origin.0, p.1 - origin.1), 1.0);
+            }
+        }
+        let (mx, mz) = (s.x / s.n, s.z / s.n);
+        let a = (s.xx - s.n * mx * mx).max(0.0);
+        let c = (s.zz - s.n * mz * mz).max(0.0);
+        let b = s.xz - s.n * mx * mz;
+        let half = 0.5 * (a - c);
+        let root = (half * half + b * b).sqrt();
+        let l_max = 0.5 * (a + c) + root;
+        let l_min = (0.5 * (a + c) - root).max(0.0);
+        // eigenvector of l_max: (b, l_max - a) or (l_max - c, b), whichever is better conditioned
+        let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
+        let norm = (u * u + v * v).sqrt();
+        let dir = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
+        Line { n: s.n, mean: (mx + origin.0, mz + origin.1), dir, l_max, l_min }
+    }
+
+    /// (perpendicular residual, along-line offset) of `q`.
+    fn offsets(&self, q: (f64, f64)) -> (f64, f64) {
+        let (dx, dz) = (q.0 - self.mean.0, q.1 - self.mean.1);
+        ((-self.dir.1 * dx + self.dir.0 * dz).abs(), self.dir.0 * dx + self.dir.1 * dz)
+    }
+
+    fn max_residual(&self, points: &[(f64, f64)], skip: Option<usize>) -> f64 {
+        points
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| Some(*i) != skip)
+            .map(|(_, p)| self.offsets(*p).0)
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Does this side's local line support `q`? (module docs)
+fn side_supports(side: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
+    if side.len() < 2 {
+        return false;
+    }
+    let base = (p.k_sigma * p.noise_mm).max(p.floor_mm);
+    let full = Line::fit(side, None, q);
+    let line = if full.max_residual(side, None) <= base {
+        full
+    } else if side.len() >= 3 {
+        let best = (0..side.len())
+            .map(|skip| (skip, Line::fit(side, Some(skip), q)))
+            .min_by(|a, b| a.1.l_min.total_cmp(&b.1.l_min));
+        match best {
+            Some((skip, l)) if l.max_residual(side, Some(skip)) <= base => l,
+            _ => return false,
+        }
+    } else {
+        return false;
+    };
+    let (r, d) = line.offsets(q);
+    let extrapolation = if line.l_max > 0.0 { 1.0 / line.n + d * d / line.l_max } else { 1.0 };
+    r <= (p.k_sigma * p.noise_mm * (1.0 + extrapolation).sqrt()).max(p.floor_mm)
+}
+
+/// Keep mask of one profile (valid points in column order).
+fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, keep: &mut [bool]) {
+    let mut cols: Vec<usize> = Vec::with_capacity(x.len());
+    let mut pts: Vec<(f64, f64)> = Vec::with_capacity(x.len());
+    for (j, (&xv, &zv)) in x.iter().zip(z).enumerate() {
+        let (xv, zv): (f64, f64) = (xv.into(), zv.into());
+        if xv.is_finite() && zv.is_finite() {
+            cols.push(j);
+            pts.push((xv, zv));
+        }
+    }
+    let mut side: Vec<(f64, f64)> = Vec::with_capacity(p.window);
+    for v in 0..pts.len() {
+        let j = cols[v];
+        side.clear();
+        side.extend(
+            (v.saturating_sub(p.window)..v)
+                .rev()
+                .take_while(|&u| j - cols[u] <= p.max_index_span)
+                .map(|u| pts[u]),
+        );
+        if side_supports(&side, pts[v], p) {
+            keep[j] = true;
+            continue;
+        }
+        side.clear();
+        side.extend(
+            (v + 1..(v + 1 + p.window).min(pts.len()))
+                .take_while(|&u| cols[u] - j <= p.max_index_span)
+                .map(|u| pts[u]),
+        );
+        keep[j] = side_supports(&side, pts[v], p);
+    }
+}
+
+/// Keep mask (row-major (M, P), true = keep) of the spike / mixed-pixel filter (module docs)
+/// over profiles `x`, `z` (laser frame, mm, NaN = invalid; invalid points are never kept).
+pub fn spike_mask<F>(x: &[F], z: &[F], profiles: usize, points_per_profile: usize, params: &SpikeParams) -> Result<Vec<bool>>
+where
+    F: Copy + Into<f64> + Send + Sync,
+{
+    params.validate()?;
+    let n = profiles * points_per_profile;
+    if x.len() != n || z.len() != n {
+        return Err(Error::input(format!(
+            "x has {} values and z has {}; expected {profiles} x {points_per_profile} = {n}",
+            x.len(),
+            z.len()
+        )));
+    }
+    let mut keep = vec![false; n];
+    if n == 0 {
+        return Ok(keep);
+    }
+    let p = points_per_profile;
+    keep.par_chunks_mut(p)
+        .zip(x.par_chunks(p).zip(z.par_chunks(p)))
+        .for_each(|(k, (xs, zs))| spike_mask_profile(xs, zs, params, k));
+    Ok(keep)
+}
+
+// ---------------------------------------------------------------------------------------------
+// statistical outliers
+
+/// Keep mask (true = inlier) of statistical outlier removal over `points` (mm; module docs).
+/// Needs at least `k + 1` points.
+pub fn statistical_outliers(points: &[[f64; 3]], k: usize, std_ratio: f64) -> Result<Vec<bool>> {
+    if k == 0 {
+        return Err(Error::input("k = 0; expected >= 1 neighbours"));
+    }
+    if !std_ratio.is_finite() {
+        return Err(Error::input(format!("std_ratio = {std_ratio}; expected a finite number")));
+    }
+    if points.len() < k + 1 {
+        return Err(Error::input(format!(
+            "statistical outlier removal with k = {k} needs at least {} points, got {}",
+            k + 1,
+            points.len()
+        )));
+    }
+    let tree = KdTree::new(points)?;
+    // k + 1: the nearest point of a point is itself (distance 0)
+    let (_, dist) = tree.knn_batch(points, k + 1)?;
+    let mean_d: Vec<f64> = dist.par_chunks(k + 1).map(|row| row[1..].iter().sum::<f64>() / k as f64).collect();
+    let n = mean_d.len() as f64;
+    let mu = mean_d.iter().sum::<f64>() / n;
+    let sigma = (mean_d.iter().map(|d| (d - mu) * (d - mu)).sum::<f64>() / n).sqrt();
+    let limit = mu + std_ratio * sigma;
+    Ok(mean_d.into_iter().map(|d| d <= limit).collect())
+}
+
+// ---------------------------------------------------------------------------------------------
+// voxel grid
+
+/// Indices (increasing) of one representative point per occupied voxel of edge `voxel_mm`.
+pub fn voxel_downsample(points: &[[f64; 3]], voxel_mm: f64) -> Result<Vec<usize>> {
+    if !(voxel_mm.is_finite() && voxel_mm > 0.0) {
+        return Err(Error::input(format!("voxel_mm = {voxel_mm}; expected a positive voxel edge in mm")));
+    }
+    let limit = (1u64 << 52) as f64;
+    let keys: Vec<([i64; 3], usize)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut key = [0i64; 3];
+            for c in 0..3 {
+                let cell = (p[c] / voxel_mm).floor();
+                if !cell.is_finite() || cell.abs() > limit {
+                    return Err(Error::input(format!(
+                        "point {i} = {p:?} is not finite or too far from the origin for voxel_mm = {voxel_mm}"
+                    )));
+                }
+                key[c] = cell as i64;
+            }
+            Ok((key, i))
+        })
+        .collect::<Result<_>>()?;
+    let mut keys = keys;
+    keys.par_sort_unstable();
+    let mut starts: Vec<usize> = Vec::new();
+    for (r, w) in keys.iter().enumerate() {
+        if r == 0 || keys[r - 1].0 != w.0 {
+            starts.push(r);
+        }
+    }
+    starts.push(keys.len());
+    let mut reps: Vec<usize> = starts
+        .par_windows(2)
+        .map(|w| {
+            let run = &keys[w[0]..w[1]];
+            let mut c = [0.0f64; 3];
+            for &(_, i) in run {
+                for a in 0..3 {
+                    c[a] += points[i][a];
+                }
+            }
+            let m = run.len() as f64;
+            let c = [c[0] / m, c[1] / m, c[2] / m];
+            // run is sorted by index within a voxel, so min_by keeps the lowest index on ties
+            run.iter()
+                .map(|&(_, i)| (i, (0..3).map(|a| (points[i][a] - c[a]).powi(2)).sum::<f64>()))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(i, _)| i)
+                .unwrap_or(run[0].1)
+        })
+        .collect();
+    reps.par_sort_unstable();
+    Ok(reps)
+}
+
+// ---------------------------------------------------------------------------------------------
+// normals
+
+/// Viewpoints for normal orientation: one for all points, or one per point (mm, cloud frame).
+#[derive(Debug, Clone, Copy)]
+pub enum Viewpoints<'a> {
+    /// The same scanner position for every point.
+    Single([f64; 3]),
+    /// `points.len()` positions, one per point (e.g. the scanner at each profile's pose).
+    PerPoint(&'a [[f64; 3]]),
+}
+
+/// Unit normals (oriented toward the viewpoints) and surface variation of every point, from
+/// the PCA of its `k` nearest points (module docs). Needs `k >= 3` and at least `k` points.
+pub fn estimate_normals(points: &[[f64; 3]], k: usize, viewpoints: Viewpoints<'_>) -> Result<(Vec<[f64; 3]>, Vec<f64>)> {
+    if k < 3 {
+        return Err(Error::input(format!("k = {k}; expected >= 3 neighbours for a plane fit")));
+    }
+    if points.len() < k {
+        return Err(Error::input(format!("normals with k = {k} need at least {k} points, got {}", points.len())));
+    }
+    match viewpoints {
+        Viewpoints::Single(v) if v.iter().any(|c| !c.is_finite()) => {
+            return Err(Error::input(format!("viewpoint {v:?} is not finite")));
+        }
+        Viewpoints::PerPoint(v) => {
+            if v.len() != points.len() {
+                return Err(Error::input(format!(
+                    "viewpoints has {} rows; expected one per point ({}) or a single (3,) position",
+                    v.len(),
+                    points.len()
+                )));
+            }
+            if let Some(i) = v.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+                return Err(Error::input(format!("viewpoints row {i} = {:?} is not finite", v[i])));
+            }
+        }
+        _ => {}
+    }
+    let tree = KdTree::new(points)?;
+    let kk = std::num::NonZeroUsize::new(k).ok_or_else(|| Error::input("k must be >= 1"))?;
+    let results: Vec<([f64; 3], f64)> = points
+        .par_iter()
+        .enumerate()
+        .with_min_len(256)
+        .map(|(i, p)| {
+            let view = match viewpoints {
+                Viewpoints::Single(v) => v,
+                Viewpoints::PerPoint(v) => v[i],
+            };
+            let neighbours = tree.knn(p, kk.get()).unwrap_or_default();
+            let pc = Vector3::from(*p);
+            // centre on the point itself first: coordinates of hundreds of mm, spreads of 0.1 mm
+            let mut mean = Vector3::zeros();
+            for &(j, _) in &neighbours {
+                mean += Vector3::from(points[j]) - pc;
+            }
+            mean /= neighbours.len() as f64;
+            let mut cov = Matrix3::zeros();
+            for &(j, _) in &neighbours {
+                let d = Vector3::from(points[j]) - pc - mean;
+                cov += d * d.transpose();
+            }
+            let to_view = Vector3::from(view) - pc;
+            let trace = cov.trace();
+            if trace <= 0.0 {
+                let n = to_view.try_normalize(0.0).unwrap_or(Vector3::z());
+                return ([n.x, n.y, n.z], 0.0);
+            }
+            let eig = SymmetricEigen::new(cov);
+            let (imin, lmin) = eig
+                .eigenvalues
+                .iter()
+                .enumerate()
+                .min_by(|a, b| a.1.total_cmp(b.1))
+                .map(|(i, l)| (i, *l))
+                .unwrap_or((0, 0.0));
+            let mut n: Vector3<f64> = eig.eigenvectors.column(imin).into_owned();
+            n /= n.norm();
+            if n.dot(&to_view) < 0.0 {
+                n = -n;
+            }
+            ([n.x, n.y, n.z], lmin.max(0.0) / trace)
+        })
+        .collect();
+    Ok(results.into_iter().unzip())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic standard normal samples (xorshift + Box-Muller), no rand dependency.
+    fn normals(n: usize, seed: u64) -> Vec<f64> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut uni = move || {
+            s ^= s >> 12;
+            s ^= s << 25;
+            s ^= s >> 27;
+            ((s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        (0..n).map(|_| (-2.0 * uni().ln()).sqrt() * (std::f64::consts::TAU * uni()).cos()).collect()
+    }
+
+    /// One profile over a step (z = 100 for x < 0, z = 90 after) on a tilted line, with noise.
+    fn step_profile(noise: f64) -> (Vec<f64>, Vec<f64>) {
+        let e = normals(200, 5);
+        let x: Vec<f64> = (0..200).map(|j| -50.0 + 0.5 * j as f64).collect();
+        let z: Vec<f64> = x
+            .iter()
+            .enumerate()
+            .map(|(j, &xv)| if xv < 0.0 { 100.0 } else { 90.0 } + 0.1 * xv + noise * e[j])
+            .collect();
+        (x, z)
+    }
+
+    #[test]
+    fn spikes_and_mixed_pixels_go_true_steps_stay() {
+        let noise = 0.02;
+        let (x, mut z) = step_profile(noise);
+        // mixed pixels: the two points either side of the step pulled halfway
+        let step = x.iter().position(|&v| v >= 0.0).unwrap();
+        z[step - 1] = 95.0 - 0.05;
+        z[step] = 94.0;
+        // isolated spikes, one in a pair
+        for &(j, dz) in &[(30usize, 3.0), (31, -2.0), (120, 1.5), (170, -0.8)] {
+            z[j] += dz;
+        }
+        let injected = [step - 1, step, 30, 31, 120, 170];
+        let params = SpikeParams { noise_mm: noise, ..SpikeParams::default() };
+        let keep = spike_mask(&x, &z, 1, x.len(), &params).unwrap();
+        for j in 0..x.len() {
+            assert_eq!(keep[j], !injected.contains(&j), "point {j} (x = {}, z = {})", x[j], z[j]);
+        }
+    }
+
+    #[test]
+    fn curved_surfaces_edges_and_nan_are_handled() {
+        // a circle of radius 25 mm seen from above (z = sqrt(r^2 - x^2)), x pitch 0.5 mm,
+        // then a 90 degree corner: a vertical wall at x = 20 (points with the same x, rising z)
+        let r = 25.0;
+        let mut x: Vec<f32> = (0..70).map(|j| -20.0 + 0.5 * j as f32).collect();
+        let mut z: Vec<f32> = x.iter().map(|&v| (r * r - v * v).sqrt()).collect();
+        // a dropout gap and an isolated lone point inside a long gap
+        for j in 20..24 {
+            x[j] = f32::NAN;
+        }
+        for j in 40..60 {
+            z[j] = f32::NAN;
+        }
+        z[50] = 20.0;
+        x[50] = 5.0;
+        let params = SpikeParams { noise_mm: 0.01, ..SpikeParams::default() };
+        let keep = spike_mask(&x, &z, 1, x.len(), &params).unwrap();
+        for j in 0..x.len() {
+            let valid = !(x[j].is_nan() || z[j].is_nan());
+            let expect = valid && j != 50;
+            assert_eq!(keep[j], expect, "point {j}");
+        }
+        // a sharp corner: horizontal then vertical, every point has support on one side
+        let xs: Vec<f64> = (0..20).map(|j| j as f64).chain((0..20).map(|_| 20.0)).collect();
+        let zs: Vec<f64> = (0..20).map(|_| 0.0).chain((0..20).map(|j| 1.0 + j as f64)).collect();
+        let keep = spike_mask(&xs, &zs, 1, xs.len(), &params).unwrap();
+        assert!(keep.iter().all(|&k| k));
+    }
+
+    #[test]
+    fn spike_mask_checks_its_input() {
+        let x = [0.0f64; 6];
+        assert!(spike_mask(&x, &x[..5], 1, 6, &SpikeParams::default()).is_err());
+        let bad = SpikeParams { window: 1, ..SpikeParams::default() };
+        assert!(spike_mask(&x, &x, 1, 6, &bad).unwrap_err().to_string().contains("window"));
+        let bad = SpikeParams { noise_mm: f64::NAN, ..SpikeParams::default() };
+        assert!(spike_mask(&x, &x, 1, 6, &bad).unwrap_err().to_string().contains("noise_mm"));
+    }
+
+    fn plane_with_outliers() -> Vec<[f64; 3]> {
+        let e = normals(3000, 9);
+        let mut pts: Vec<[f64; 3]> = (0..2500)
+            .map(|i| [(i % 50) as f64, (i / 50) as f64, 0.01 * e[i]])
+            .collect();
+        for i in 0..25 {
+            pts.push([e[2500 + i] * 20.0 + 25.0, e[2600 + i] * 20.0 + 25.0, 8.0 + 5.0 * e[2700 + i].abs()]);
+        }
+        pts
+    }
+
+    #[test]
+    fn statistical_outliers_removes_floating_points() {
+        let pts = plane_with_outliers();
+        let keep = statistical_outliers(&pts, 8, 2.0).unwrap();
+        let removed_plane = keep[..2500].iter().filter(|&&k| !k).count();
+        let kept_outliers = keep[2500..].iter().filter(|&&k| k).count();
+        assert_eq!(removed_plane, 0);
+        assert!(kept_outliers <= 1, "{kept_outliers}");
+        assert!(statistical_outliers(&pts[..5], 8, 2.0).is_err());
+    }
+
+    #[test]
+    fn voxel_grid_picks_one_point_per_voxel_deterministically() {
+        let pts = plane_with_outliers();
+        let reps = voxel_downsample(&pts, 5.0).unwrap();
+        assert!(reps.windows(2).all(|w| w[0] < w[1]));
+        let key = |p: &[f64; 3]| [(p[0] / 5.0).floor() as i64, (p[1] / 5.0).floor() as i64, (p[2] / 5.0).floor() as i64];
+        let occupied: std::collections::BTreeSet<[i64; 3]> = pts.iter().map(key).collect();
+        let chosen: std::collections::BTreeSet<[i64; 3]> = reps.iter().map(|&i| key(&pts[i])).collect();
+        assert_eq!(reps.len(), occupied.len());
+        assert_eq!(chosen, occupied);
+        // the plane voxels are 5 x 5 grid points: the one nearest the centroid is the middle one
+        let first = reps.iter().find(|&&i| key(&pts[i]) == [0, 0, -1] || key(&pts[i]) == [0, 0, 0]).unwrap();
+        assert_eq!((pts[*first][0], pts[*first][1]), (2.0, 2.0));
+        assert_eq!(voxel_downsample(&pts, 5.0).unwrap(), reps);
+        assert!(voxel_downsample(&pts, 0.0).is_err());
+        assert!(voxel_downsample(&[[f64::NAN, 0.0, 0.0]], 1.0).is_err());
+    }
+
+    #[test]
+    fn normals_of_a_sphere_point_outward_toward_an_outside_viewer() {
+        // points on a sphere of radius 40 about (100, 200, 300), viewed from outside per point
+        let c = [100.0, 200.0, 300.0];
+        let mut pts = Vec::new();
+        let mut views = Vec::new();
+        for a in 0..60 {
+            for b in 1..30 {
+                let (th, ph) = (a as f64 * std::f64::consts::TAU / 60.0, b as f64 * std::f64::consts::PI / 30.0);
+                let u = [th.cos() * ph.sin(), th.sin() * ph.sin(), ph.cos()];
+                pts.push([c[0] + 40.0 * u[0], c[1] + 40.0 * u[1], c[2] + 40.0 * u[2]]);
+                views.push([c[0] + 200.0 * u[0], c[1] + 200.0 * u[1], c[2] + 200.0 * u[2]]);
+            }
+        }
+        let (n, var) = estimate_normals(&pts, 10, Viewpoints::PerPoint(&views)).unwrap();
+        for (i, p) in pts.iter().enumerate() {
+            let radial = [(p[0] - c[0]) / 40.0, (p[1] - c[1]) / 40.0, (p[2] - c[2]) / 40.0];
+            let cos = n[i][0] * radial[0] + n[i][1] * radial[1] + n[i][2] * radial[2];
+            assert!(cos > 0.99, "point {i}: cos = {cos}");
+            assert!(var[i] < 0.05);
+        }
+        // a single viewpoint at the centre flips every normal inward
+        let (n_in, _) = estimate_normals(&pts, 10, Viewpoints::Single(c)).unwrap();
+        assert!(n_in.iter().zip(&n).all(|(a, b)| a[0] * b[0] + a[1] * b[1] + a[2] * b[2] < -0.99));
+        assert!(estimate_normals(&pts, 2, Viewpoints::Single(c)).is_err());
+        assert!(estimate_normals(&pts, 10, Viewpoints::PerPoint(&views[..3])).is_err());
+    }
+}
