@@ -92,6 +92,37 @@ def laser_to_frame(
 def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """p_a = T_a_b @ p_b for (N, 3) points in mm (parallel)."""
 
+def spike_filter(
+    x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    noise_mm: float,
+    k_sigma: float = 4.0,
+    floor_mm: float = 0.05,
+    window: int = 4,
+    max_index_span: int = 12,
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (M, P) of the spike / mixed-pixel filter along each profile (laser frame, mm).
+
+    A point is kept when the robust TLS line of its `window` valid neighbours on at least one
+    side passes within max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm) of it.
+    NaN points are never kept; points with < 2 neighbours on both sides are removed.
+    """
+
+def statistical_outliers(
+    points: npt.NDArray[np.float64], k: int = 16, std_ratio: float = 2.0
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (N,): mean distance to k nearest others <= mean + std_ratio * std (mm)."""
+
+def voxel_downsample(points: npt.NDArray[np.float64], voxel_mm: float) -> npt.NDArray[np.int64]:
+    """Increasing indices of one point per occupied voxel (origin-aligned grid, edge voxel_mm);
+    the point nearest its voxel's centroid."""
+
+def estimate_normals(
+    points: npt.NDArray[np.float64], viewpoints: npt.NDArray[np.float64], k: int = 16
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """k-NN PCA normals (N, 3), oriented toward viewpoints ((3,) or (N, 3), mm, same frame),
+    and surface variation (N,) = l_min / trace (0 on a plane)."""
+
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
 # --- registration: ICP, signed distance (owner: registration) ---

@@ -400,6 +400,110 @@ fn transform_points<'py>(
     points_out(py, out)
 }
 
+// ---------------------------------------------------------------------------------------------
+// filters
+
+/// Keep mask of the spike / mixed-pixel filter along each profile (laser frame, mm).
+///
+/// `x`, `z`: (M, P) float32/float64, NaN = invalid (never kept). A point is kept when the
+/// total-least-squares line of its `window` nearest valid neighbours on at least one side (within
+/// `max_index_span` columns, robust to one bad neighbour) passes within
+/// `max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm)` of it. `noise_mm` is the depth
+/// noise sigma (include quantization). Returns keep (M, P) bool. Parallel, GIL released.
+#[pyfunction]
+#[pyo3(signature = (x, z, noise_mm, k_sigma = 4.0, floor_mm = 0.05, window = 4, max_index_span = 12))]
+fn spike_filter<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    z: &Bound<'py, PyAny>,
+    noise_mm: f64,
+    k_sigma: f64,
+    floor_mm: f64,
+    window: usize,
+    max_index_span: usize,
+) -> PyResult<Bound<'py, PyArray2<bool>>> {
+    let params = cvrepair::filters::SpikeParams { window, noise_mm, k_sigma, floor_mm, max_index_span };
+    let grid = Grid::new(x, z)?;
+    let (m, p) = grid.shape();
+    let keep = match &grid {
+        Grid::F32(xa, za) => {
+            let (xs, zs) = (data(xa), data(za));
+            run_detached(py, "spike_filter", || cvrepair::filters::spike_mask(&xs, &zs, m, p, &params))?
+        }
+        Grid::F64(xa, za) => {
+            let (xs, zs) = (data(xa), data(za));
+            run_detached(py, "spike_filter", || cvrepair::filters::spike_mask(&xs, &zs, m, p, &params))?
+        }
+    };
+    matrix(py, keep, m, p)
+}
+
+/// Keep mask (N,) bool of statistical outlier removal: point i is an outlier when the mean
+/// distance to its `k` nearest other points exceeds mean + std_ratio * std over the cloud.
+#[pyfunction]
+#[pyo3(signature = (points, k = 16, std_ratio = 2.0))]
+fn statistical_outliers<'py>(
+    py: Python<'py>,
+    points: &Bound<'py, PyAny>,
+    k: usize,
+    std_ratio: f64,
+) -> PyResult<Bound<'py, PyArray1<bool>>> {
+    let pts = Points3::new(points, "statistical_outliers points")?;
+    let rows = pts.rows();
+    let keep = run_detached(py, "statistical_outliers", || cvrepair::filters::statistical_outliers(&rows, k, std_ratio))?;
+    Ok(PyArray1::from_vec(py, keep))
+}
+
+/// Indices (increasing, int64) of one point per occupied voxel of edge `voxel_mm` (voxels
+/// aligned to the frame's origin; the point nearest the voxel's centroid represents it).
+#[pyfunction]
+fn voxel_downsample<'py>(py: Python<'py>, points: &Bound<'py, PyAny>, voxel_mm: f64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let pts = Points3::new(points, "voxel_downsample points")?;
+    let rows = pts.rows();
+    let idx = run_detached(py, "voxel_downsample", || cvrepair::filters::voxel_downsample(&rows, voxel_mm))?;
+    Ok(PyArray1::from_vec(py, indices_i64(idx)))
+}
+
+/// Normals by PCA of each point's `k` nearest points, oriented toward `viewpoints` ((3,) for
+/// one scanner position, or (N, 3) one per point; mm, the cloud's frame). Returns
+/// `(normals (N, 3) unit, variation (N,) = l_min / trace, 0 on a plane)`.
+#[pyfunction]
+#[pyo3(signature = (points, viewpoints, k = 16))]
+fn estimate_normals<'py>(
+    py: Python<'py>,
+    points: &Bound<'py, PyAny>,
+    viewpoints: &Bound<'py, PyAny>,
+    k: usize,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let pts = Points3::new(points, "estimate_normals points")?;
+    let rows = pts.rows();
+    let expect = "a (3,) float64 viewpoint or an (N, 3) float64 array of viewpoints in mm";
+    let single: Option<[f64; 3]> = match viewpoints.extract::<PyReadonlyArrayDyn<'_, f64>>() {
+        Ok(a) if a.ndim() == 1 && a.shape()[0] == 3 => {
+            let v = data(&a);
+            Some([v[0], v[1], v[2]])
+        }
+        Ok(a) if a.ndim() == 2 => None,
+        Ok(a) => {
+            return Err(InputError::new_err(format!("viewpoints: expected {expect}, got shape {:?}", a.shape())));
+        }
+        Err(_) => return Err(InputError::new_err(format!("viewpoints: expected {expect}, got {}", describe(viewpoints)))),
+    };
+    let (normals, variation) = match single {
+        Some(v) => run_detached(py, "estimate_normals", || {
+            cvrepair::filters::estimate_normals(&rows, k, cvrepair::filters::Viewpoints::Single(v))
+        })?,
+        None => {
+            let views = Points3::new(viewpoints, "viewpoints")?;
+            let vrows = views.rows();
+            run_detached(py, "estimate_normals", || {
+                cvrepair::filters::estimate_normals(&rows, k, cvrepair::filters::Viewpoints::PerPoint(&vrows))
+            })?
+        }
+    };
+    Ok((points_out(py, normals)?, PyArray1::from_vec(py, variation)))
+}
+
 /// Register this domain's functions on the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyKdTree>()?;
@@ -407,5 +511,9 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segments_occluded, m)?)?;
     m.add_function(wrap_pyfunction!(laser_to_frame, m)?)?;
     m.add_function(wrap_pyfunction!(transform_points, m)?)?;
+    m.add_function(wrap_pyfunction!(spike_filter, m)?)?;
+    m.add_function(wrap_pyfunction!(statistical_outliers, m)?)?;
+    m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
+    m.add_function(wrap_pyfunction!(estimate_normals, m)?)?;
     Ok(())
 }
