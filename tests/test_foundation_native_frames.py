@@ -139,3 +139,18 @@ def test_int64_station_and_float64_grid_are_accepted(scan):
     b = laser_to_frame(x.astype(np.float64), z.astype(np.float64), theta, station.astype(np.int64), *rest)
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)
+
+
+def test_keep_mask_drops_points(scan):
+    x = scan[0]
+    keep = np.ones(x.shape, dtype=bool)
+    keep[:, ::3] = False
+    points, profile, index, _ = laser_to_frame(*scan, frame="table", keep=keep)
+    full = laser_to_frame(*scan, frame="table")
+    sel = keep[full[1], full[2]]
+    np.testing.assert_array_equal(points, full[0][sel])
+    assert np.all(index % 3 != 0)
+    with pytest.raises(InputError, match="keep"):
+        laser_to_frame(*scan, frame="table", keep=keep[:, 1:])
+    with pytest.raises(InputError, match="keep"):
+        laser_to_frame(*scan, frame="table", keep=keep.astype(np.uint8))

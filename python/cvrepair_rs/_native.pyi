@@ -81,12 +81,14 @@ def laser_to_frame(
     T_table_stage: npt.NDArray[np.float64],
     T_stage_part0: npt.NDArray[np.float64],
     frame: str = "part",
+    keep: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.int32]]:
     """Laser profile points (x, z (M, P) mm, NaN = invalid, dropped) to frame
     "laser" | "table" | "stage" | "part" per CONVENTIONS:
     p_P = inv(T_stage_part0) @ Rx(-theta) @ inv(T_table_stage) @ T_table_laser[station] @ (x, 0, z).
     theta (M,) rad; station (M,) index into T_table_laser (K, 4, 4). Returns (points (N, 3) mm,
-    profile (N,), index in profile (N,), station (N,)) in profile order.
+    profile (N,), index in profile (N,), station (N,)) in profile order. keep (M, P) bool
+    (e.g. from spike_filter) also drops the points where it is False.
     """
 
 def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

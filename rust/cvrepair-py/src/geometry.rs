@@ -326,11 +326,12 @@ impl<'py> Grid<'py> {
 /// `x`, `z`: (M, P) float32/float64 laser coordinates, mm, NaN = invalid (dropped); `theta`:
 /// (M,) float64 stage angle, rad; `station`: (M,) int32 index into `T_table_laser` (K, 4, 4).
 /// Returns `(points (N, 3) float64 mm, profile (N,) int32, index (N,) int32, station (N,)
-/// int32)` in profile order. Parallel, GIL released.
+/// int32)` in profile order. `keep` ((M, P) bool, optional, e.g. from `spike_filter`) drops
+/// the points where it is False. Parallel, GIL released.
 #[pyfunction]
 #[allow(non_snake_case)]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (x, z, theta, station, T_table_laser, T_table_stage, T_stage_part0, frame = "part"))]
+#[pyo3(signature = (x, z, theta, station, T_table_laser, T_table_stage, T_stage_part0, frame = "part", keep = None))]
 fn laser_to_frame<'py>(
     py: Python<'py>,
     x: &Bound<'py, PyAny>,
@@ -341,6 +342,7 @@ fn laser_to_frame<'py>(
     T_table_stage: &Bound<'py, PyAny>,
     T_stage_part0: &Bound<'py, PyAny>,
     frame: &str,
+    keep: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>)> {
     let frame: cvrepair::frames::Frame = frame.parse().map_err(crate::errors::to_py)?;
     let grid = Grid::new(x, z)?;
@@ -348,6 +350,17 @@ fn laser_to_frame<'py>(
     let theta = vector_f64(theta, m, "theta")?;
     let theta = data(&theta);
     let station = vector_i32(station, m, "station")?;
+    let keep = keep
+        .map(|k| {
+            let expect = format!("an ({m}, {p}) bool keep mask like the one spike_filter returns");
+            let a = array::<bool>(k, 2, "keep", &expect)?;
+            if a.shape() != [m, p] {
+                return Err(InputError::new_err(format!("keep: expected {expect}, got shape {:?}", a.shape())));
+            }
+            Ok(a)
+        })
+        .transpose()?;
+    let keep = keep.as_ref().map(|k| data(k));
     let chain = cvrepair::frames::FrameChain::new(
         transforms4(T_table_laser, "T_table_laser")?,
         transform4(T_table_stage, "T_table_stage")?,
@@ -358,14 +371,20 @@ fn laser_to_frame<'py>(
         Grid::F32(xa, za) => {
             let (xs, zs) = (data(xa), data(za));
             run_detached(py, "laser_to_frame", || {
-                let g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                let mut g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                if let Some(k) = &keep {
+                    g = g.with_keep(k)?;
+                }
                 cvrepair::frames::laser_to_frame(&g, &chain, frame)
             })?
         }
         Grid::F64(xa, za) => {
             let (xs, zs) = (data(xa), data(za));
             run_detached(py, "laser_to_frame", || {
-                let g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                let mut g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                if let Some(k) = &keep {
+                    g = g.with_keep(k)?;
+                }
                 cvrepair::frames::laser_to_frame(&g, &chain, frame)
             })?
         }

@@ -173,7 +173,9 @@ fn side_supports(side: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
     }
     let base = (p.k_sigma * p.noise_mm).max(p.floor_mm);
     let full = Line::fit(side, None, q);
-    let line = if full.max_residual(side, None) <= base {
+    // l_min is the sum of squared residuals, so l_min <= base^2 bounds each one: the cheap test
+    // settles the usual case without a pass over the residuals.
+    let line = if full.l_min <= base * base || full.max_residual(side, None) <= base {
         full
     } else if side.len() >= 3 {
         let best = (0..side.len())
@@ -188,7 +190,8 @@ fn side_supports(side: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
     };
     let (r, d) = line.offsets(q);
     let extrapolation = if line.l_max > 0.0 { 1.0 / line.n + d * d / line.l_max } else { 1.0 };
-    r <= (p.k_sigma * p.noise_mm * (1.0 + extrapolation).sqrt()).max(p.floor_mm)
+    let ks = p.k_sigma * p.noise_mm;
+    r * r <= (ks * ks * (1.0 + extrapolation)).max(p.floor_mm * p.floor_mm)
 }
 
 /// Keep mask of one profile (valid points in column order).

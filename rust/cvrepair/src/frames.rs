@@ -222,9 +222,32 @@ pub struct ProfileGrid<'a, F> {
     points_per_profile: usize,
     theta: &'a [f64],
     station: &'a [i32],
+    keep: Option<&'a [bool]>,
 }
 
 impl<'a, F> ProfileGrid<'a, F> {
+    /// Also drop the points where `keep` (row-major (M, P), e.g. from
+    /// [`crate::filters::spike_mask`]) is false, without copying the grid.
+    pub fn with_keep(mut self, keep: &'a [bool]) -> Result<Self> {
+        if keep.len() != self.x.len() {
+            return Err(Error::input(format!(
+                "keep has {} values; expected one per grid point ({} x {} = {})",
+                keep.len(),
+                self.profiles,
+                self.points_per_profile,
+                self.x.len()
+            )));
+        }
+        self.keep = Some(keep);
+        Ok(self)
+    }
+
+    /// Is point `flat` (row-major index) kept by the mask (true when there is none)?
+    #[inline]
+    fn kept(&self, flat: usize) -> bool {
+        self.keep.is_none_or(|k| k[flat])
+    }
+
     /// Check the lengths: `x`, `z` hold `profiles * points_per_profile` values, `theta` and
     /// `station` one per profile; every theta is finite.
     pub fn new(
@@ -258,7 +281,7 @@ impl<'a, F> ProfileGrid<'a, F> {
         if let Some(i) = theta.iter().position(|t| !t.is_finite()) {
             return Err(Error::input(format!("theta[{i}] = {}; expected a finite angle in rad", theta[i])));
         }
-        Ok(ProfileGrid { x, z, profiles, points_per_profile, theta, station })
+        Ok(ProfileGrid { x, z, profiles, points_per_profile, theta, station, keep: None })
     }
 }
 
@@ -281,7 +304,8 @@ const PROFILES_PER_TASK: usize = 64;
 /// Map every valid laser point of `grid` to `frame` (module docs), dropping invalid (NaN)
 /// points and keeping each point's provenance (profile, index in profile, station).
 ///
-/// A point is valid when both `x` and `z` are finite; a point with either NaN is dropped. An
+/// A point is valid when both `x` and `z` are finite (and the grid's keep mask, if any, is
+/// true); a point with either NaN is dropped. An
 /// infinite coordinate is refused (CONVENTIONS: invalid points are NaN, never a sentinel), as is
 /// a station outside `0..K`.
 pub fn laser_to_frame<F>(grid: &ProfileGrid<'_, F>, chain: &FrameChain, frame: Frame) -> Result<Reconstruction>
@@ -320,7 +344,7 @@ where
                         flat % p
                     )));
                 }
-                n += usize::from(!xv.is_nan() && !zv.is_nan());
+                n += usize::from(!xv.is_nan() && !zv.is_nan() && grid.kept(rows.start * p + j));
             }
             Ok(n)
         })
@@ -358,7 +382,7 @@ where
             let (xs, zs) = (&grid.x[row * p..(row + 1) * p], &grid.z[row * p..(row + 1) * p]);
             for (j, (&xv, &zv)) in xs.iter().zip(zs).enumerate() {
                 let (xv, zv): (f64, f64) = (xv.into(), zv.into());
-                if xv.is_nan() || zv.is_nan() {
+                if xv.is_nan() || zv.is_nan() || !grid.kept(row * p + j) {
                     continue;
                 }
                 pts[o] = [
@@ -468,6 +492,13 @@ mod tests {
         assert!(worst < 1e-9, "worst radial error {worst:e} mm");
         // provenance is in profile order
         assert!(rec.profile.windows(2).all(|w| w[0] <= w[1]));
+        // a keep mask drops exactly the masked points
+        let keep: Vec<bool> = (0..m * p).map(|f| f % 5 != 0).collect();
+        let masked = laser_to_frame(&grid.with_keep(&keep).unwrap(), &chain, Frame::Part).unwrap();
+        let expected_masked = (0..m * p).filter(|&f| keep[f] && !x[f].is_nan()).count();
+        assert_eq!(masked.points.len(), expected_masked);
+        assert!(masked.profile.iter().zip(&masked.index).all(|(&i, &j)| (i as usize * p + j as usize) % 5 != 0));
+        assert!(grid.with_keep(&keep[1..]).is_err());
         // the laser frame is (x, 0, z) itself
         let lf = laser_to_frame(&grid, &chain, Frame::Laser).unwrap();
         assert!(lf.points.iter().all(|q| q[1] == 0.0));
