@@ -14,6 +14,11 @@ use pyo3::prelude::*;
 use crate::errors::{run_detached, InputError};
 use crate::mesh::PyMesh;
 
+/// A new 1-D numpy array handed to Python.
+type Arr1<'py, T> = Bound<'py, PyArray1<T>>;
+/// A new 2-D numpy array handed to Python.
+type Arr2<'py, T> = Bound<'py, PyArray2<T>>;
+
 // ---------------------------------------------------------------------------------------------
 // input / output helpers
 
@@ -85,13 +90,13 @@ impl<'py> Points3<'py> {
 }
 
 /// Move a row-major vector into a new (rows, cols) numpy array.
-fn matrix<'py, T: Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Bound<'py, PyArray2<T>>> {
+fn matrix<'py, T: Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Arr2<'py, T>> {
     Array2::from_shape_vec((rows, cols), v)
         .map(|a| a.into_pyarray(py))
         .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
 }
 
-fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Arr2<'py, f64>> {
     let n = v.len();
     matrix(py, v.into_flattened(), n, 3)
 }
@@ -133,7 +138,7 @@ impl PyKdTree {
         py: Python<'py>,
         queries: &Bound<'py, PyAny>,
         k: usize,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
+    ) -> PyResult<(Arr2<'py, f64>, Arr2<'py, i64>)> {
         let q = Points3::new(queries, "KdTree.query queries")?;
         let rows = q.rows();
         let (idx, dist) = run_detached(py, "KdTree.query", || self.inner.knn_batch(&rows, k))?;
@@ -146,7 +151,7 @@ impl PyKdTree {
         &self,
         py: Python<'py>,
         queries: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>)> {
+    ) -> PyResult<(Arr1<'py, f64>, Arr1<'py, i64>)> {
         let q = Points3::new(queries, "KdTree.nearest queries")?;
         let rows = q.rows();
         let (idx, dist) = run_detached(py, "KdTree.nearest", || self.inner.nearest_batch(&rows))?;
@@ -161,7 +166,7 @@ impl PyKdTree {
         py: Python<'py>,
         queries: &Bound<'py, PyAny>,
         radius: f64,
-    ) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>)> {
+    ) -> PyResult<(Arr1<'py, i64>, Arr1<'py, i64>, Arr1<'py, f64>)> {
         let q = Points3::new(queries, "KdTree.query_radius queries")?;
         let rows = q.rows();
         let (off, idx, dist) =
@@ -193,7 +198,7 @@ fn cast_rays<'py>(
     origins: &Bound<'py, PyAny>,
     directions: &Bound<'py, PyAny>,
     max_toi: f64,
-) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray2<f64>>)> {
+) -> PyResult<(Arr1<'py, f64>, Arr1<'py, i64>, Arr2<'py, f64>)> {
     let o = Points3::new(origins, "cast_rays origins")?;
     let d = Points3::new(directions, "cast_rays directions")?;
     let (o, d) = (o.rows(), d.rows());
@@ -213,7 +218,7 @@ fn segments_occluded<'py>(
     starts: &Bound<'py, PyAny>,
     ends: &Bound<'py, PyAny>,
     eps_mm: f64,
-) -> PyResult<Bound<'py, PyArray1<bool>>> {
+) -> PyResult<Arr1<'py, bool>> {
     let s = Points3::new(starts, "segments_occluded starts")?;
     let e = Points3::new(ends, "segments_occluded ends")?;
     let (s, e) = (s.rows(), e.rows());
@@ -287,6 +292,9 @@ fn vector_i32(obj: &Bound<'_, PyAny>, n: usize, what: &str) -> PyResult<Vec<i32>
     Ok(values)
 }
 
+/// Reconstructed points with provenance: (points, profile, index, station).
+type Provenanced<'py> = (Arr2<'py, f64>, Arr1<'py, i32>, Arr1<'py, i32>, Arr1<'py, i32>);
+
 /// Profile grids x, z as float32 or float64 (M, P) arrays (both the same dtype).
 enum Grid<'py> {
     F32(PyReadonlyArrayDyn<'py, f32>, PyReadonlyArrayDyn<'py, f32>),
@@ -343,7 +351,7 @@ fn laser_to_frame<'py>(
     T_stage_part0: &Bound<'py, PyAny>,
     frame: &str,
     keep: Option<&Bound<'py, PyAny>>,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>)> {
+) -> PyResult<Provenanced<'py>> {
     let frame: cvrepair::frames::Frame = frame.parse().map_err(crate::errors::to_py)?;
     let grid = Grid::new(x, z)?;
     let (m, p) = grid.shape();
@@ -405,7 +413,7 @@ fn transform_points<'py>(
     py: Python<'py>,
     T_a_b: &Bound<'py, PyAny>,
     points: &Bound<'py, PyAny>,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
+) -> PyResult<Arr2<'py, f64>> {
     let expect = "a (4, 4) float64 homogeneous transform";
     let arr = array::<f64>(T_a_b, 2, "T_a_b", expect)?;
     if arr.shape() != [4, 4] {
@@ -430,6 +438,7 @@ fn transform_points<'py>(
 /// `max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm)` of it. `noise_mm` is the depth
 /// noise sigma (include quantization). Returns keep (M, P) bool. Parallel, GIL released.
 #[pyfunction]
+#[allow(clippy::too_many_arguments)]
 #[pyo3(signature = (x, z, noise_mm, k_sigma = 4.0, floor_mm = 0.05, window = 4, max_index_span = 12))]
 fn spike_filter<'py>(
     py: Python<'py>,
@@ -440,7 +449,7 @@ fn spike_filter<'py>(
     floor_mm: f64,
     window: usize,
     max_index_span: usize,
-) -> PyResult<Bound<'py, PyArray2<bool>>> {
+) -> PyResult<Arr2<'py, bool>> {
     let params = cvrepair::filters::SpikeParams { window, noise_mm, k_sigma, floor_mm, max_index_span };
     let grid = Grid::new(x, z)?;
     let (m, p) = grid.shape();
@@ -466,7 +475,7 @@ fn statistical_outliers<'py>(
     points: &Bound<'py, PyAny>,
     k: usize,
     std_ratio: f64,
-) -> PyResult<Bound<'py, PyArray1<bool>>> {
+) -> PyResult<Arr1<'py, bool>> {
     let pts = Points3::new(points, "statistical_outliers points")?;
     let rows = pts.rows();
     let keep = run_detached(py, "statistical_outliers", || cvrepair::filters::statistical_outliers(&rows, k, std_ratio))?;
@@ -476,7 +485,7 @@ fn statistical_outliers<'py>(
 /// Indices (increasing, int64) of one point per occupied voxel of edge `voxel_mm` (voxels
 /// aligned to the frame's origin; the point nearest the voxel's centroid represents it).
 #[pyfunction]
-fn voxel_downsample<'py>(py: Python<'py>, points: &Bound<'py, PyAny>, voxel_mm: f64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+fn voxel_downsample<'py>(py: Python<'py>, points: &Bound<'py, PyAny>, voxel_mm: f64) -> PyResult<Arr1<'py, i64>> {
     let pts = Points3::new(points, "voxel_downsample points")?;
     let rows = pts.rows();
     let idx = run_detached(py, "voxel_downsample", || cvrepair::filters::voxel_downsample(&rows, voxel_mm))?;
@@ -493,7 +502,7 @@ fn estimate_normals<'py>(
     points: &Bound<'py, PyAny>,
     viewpoints: &Bound<'py, PyAny>,
     k: usize,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+) -> PyResult<(Arr2<'py, f64>, Arr1<'py, f64>)> {
     let pts = Points3::new(points, "estimate_normals points")?;
     let rows = pts.rows();
     let expect = "a (3,) float64 viewpoint or an (N, 3) float64 array of viewpoints in mm";
