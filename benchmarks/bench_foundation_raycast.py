@@ -18,6 +18,7 @@ import time
 import numpy as np
 import trimesh
 
+from _foundation_timing import best_of
 from cvrepair_rs._native import Mesh, cast_rays, num_threads
 
 
@@ -59,15 +60,6 @@ def scanner_rays(n_rays: int, per_profile: int = 1000):
     return origins, directions
 
 
-def timed(fn, repeats):
-    best, out = np.inf, None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sections", type=int, default=500)
@@ -87,13 +79,13 @@ def main() -> None:
     print(f"mesh: {len(faces)} triangles (oriented: {mesh.is_oriented}), BVH build {t_build * 1e3:.0f} ms; "
           f"{len(origins)} rays; {num_threads()} rayon threads")
 
-    t_rs, (toi, face, _) = timed(lambda: cast_rays(mesh, origins, directions, 1000.0), args.repeats)
+    t_rs, (toi, face, _) = best_of(lambda: cast_rays(mesh, origins, directions, 1000.0), args.repeats)
     rate_rs = len(origins) / t_rs
     print(f"cvrepair cast_rays        : {rate_rs / 1e6:8.3f} M rays/s  ({np.isfinite(toi).mean():.1%} hit)")
 
     def compare(name, intersector, n):
         o, d = origins[:n], directions[:n]
-        t, (loc, ray_idx, tri) = timed(lambda: intersector.intersects_location(o, d, multiple_hits=False), 1)
+        t, (loc, ray_idx, tri) = best_of(lambda: intersector.intersects_location(o, d, multiple_hits=False), 1)
         rate = n / t
         dist = np.full(n, np.nan)
         dist[ray_idx] = np.linalg.norm(loc - o[ray_idx], axis=1)

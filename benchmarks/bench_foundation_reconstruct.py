@@ -13,10 +13,10 @@ a boolean mask), with the ratio. The two outputs are compared point by point.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from _foundation_timing import best_of
 from cvrepair_rs._native import laser_to_frame, num_threads, spike_filter
 from cvrepair_rs.frames import axis_angle, inv, translation
 
@@ -53,15 +53,6 @@ def numpy_chain(x, z, theta, station, T_table_laser, T_table_stage, T_stage_part
     Ar = A[rows]
     points = Ar[:, :3, 0] * xv[:, None] + Ar[:, :3, 2] * zv[:, None] + Ar[:, :3, 3]
     return points, rows.astype(np.int32), cols.astype(np.int32), station[rows]
-
-
-def best_of(fn, repeats: int):
-    best, out = np.inf, None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def main() -> None:
