@@ -15,7 +15,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from cvrepair_rs.errors import ArchiveError
+from cvrepair_rs.errors import ArchiveError, InputError
 
 
 @contextlib.contextmanager
@@ -109,3 +109,478 @@ def read_transform(path: str | os.PathLike[str], key: str = "T_stage_part0") -> 
             raise ArchiveError(f"{p}: cannot read a 4x4 matrix of numbers ({exc})") from None
     arr = np.asarray(value, dtype=np.float64)
     return check_transform(arr, f"{p}:{key}" if p.suffix.lower() == ".json" else str(p))
+
+
+# --------------------------------------------------------------------------------------------
+# Plain-text profile exports (vendor software) -> Scan
+# --------------------------------------------------------------------------------------------
+
+#: Values vendor exports use for "no return". Keyence LJ-X writes -99999.9999, Gocator CSVs
+#: -32768 (its int16 null), many tools -9999/-99999. Compared after parsing as float64.
+DEFAULT_SENTINELS: tuple[float, ...] = (-99999.9999, -99999.0, -9999.0, -32768.0, 32767.0)
+
+PROFILE_CSV_COLUMNS = ("profile", "x_mm", "z_mm", "theta_rad", "t_s")
+
+
+def read_profile_csv(
+    path: str | os.PathLike[str],
+    *,
+    mount: str,
+    T_table_laser_nominal: np.ndarray | None = None,
+    T_stage_part0_nominal: np.ndarray | None = None,
+    scanner: dict[str, Any] | None = None,
+    stage: dict[str, Any] | None = None,
+    part_name: str = "",
+    cad: str = "",
+    kind: str = "other",
+    description: str = "",
+    sentinels: tuple[float, ...] = DEFAULT_SENTINELS,
+):
+    """Import a plain-text profile export as a :class:`~cvrepair_rs.archive.Scan`.
+
+    Format (docs/simulator.md, "Profile CSV"): UTF-8 CSV, lines starting with ``#`` are
+    comments, one header line naming the columns ``profile,x_mm,z_mm,theta_rad,t_s`` and
+    optionally ``station`` (in any order), then one row per point. ``profile`` is the 0-based
+    profile index; ``x_mm``/``z_mm`` are laser-frame coordinates; ``theta_rad`` (stage encoder
+    angle) and ``t_s`` (time) repeat on every row of a profile and must agree within it.
+    Points keep their row order inside a profile; profiles with fewer points are padded with NaN.
+    Empty cells, ``nan`` and any value equal to one of ``sentinels`` become NaN (invalid).
+
+    Scanner and stage attributes not given default to values derived from the data (points per
+    profile, median x pitch, line rate from the times). ``T_table_laser_nominal`` (K, 4, 4 or
+    4, 4) defaults to identity. Errors (:class:`ArchiveError`) name the file, line and column.
+    """
+    from cvrepair_rs.archive import Scan, validate_scan
+    from cvrepair_rs.errors import InputError
+
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise ArchiveError(f"{p}: profile CSV not found") from None
+    except UnicodeDecodeError as exc:
+        raise ArchiveError(f"{p}: profile CSV is not UTF-8 text ({exc})") from None
+    body = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not body:
+        raise ArchiveError(f"{p}: profile CSV has no header line (expected columns {','.join(PROFILE_CSV_COLUMNS)})")
+    header = [h.strip() for h in body[0][1].split(",")]
+    missing = [c for c in PROFILE_CSV_COLUMNS if c not in header]
+    if missing:
+        raise ArchiveError(f"{p}: line {body[0][0]}: header lacks column(s) {missing}; got {header}, expected {','.join(PROFILE_CSV_COLUMNS)}[,station]")
+    col = {name: header.index(name) for name in header}
+    rows = body[1:]
+    if not rows:
+        raise ArchiveError(f"{p}: profile CSV has a header but no data rows (the scan is empty)")
+    n = len(rows)
+    data = np.full((n, len(header)), np.nan)
+    for r, (lineno, ln) in enumerate(rows):
+        cells = ln.split(",")
+        if len(cells) != len(header):
+            raise ArchiveError(f"{p}: line {lineno}: {len(cells)} cells, expected {len(header)} ({','.join(header)})")
+        for c, cell in enumerate(cells):
+            s = cell.strip()
+            if s == "" or s.lower() == "nan":
+                continue
+            try:
+                data[r, c] = float(s)
+            except ValueError:
+                raise ArchiveError(f"{p}: line {lineno}, column {header[c]!r}: {s!r} is not a number") from None
+    sentinel_arr = np.asarray(sentinels, dtype=np.float64)
+    for name in ("x_mm", "z_mm"):
+        v = data[:, col[name]]
+        v[np.isin(v, sentinel_arr)] = np.nan
+    for name in ("profile", "theta_rad", "t_s") + (("station",) if "station" in col else ()):
+        v = data[:, col[name]]
+        bad = np.flatnonzero(~np.isfinite(v) | np.isin(v, sentinel_arr))
+        if bad.size:
+            raise ArchiveError(f"{p}: line {rows[bad[0]][0]}, column {name!r}: missing or sentinel value; expected a finite number on every row")
+    prof = data[:, col["profile"]]
+    if np.any(prof != np.round(prof)) or prof.min() < 0:
+        raise ArchiveError(f"{p}: column 'profile' must hold non-negative integers")
+    prof = prof.astype(np.int64)
+    ids, inverse, counts = np.unique(prof, return_inverse=True, return_counts=True)
+    M, P = ids.size, int(counts.max())
+    x = np.full((M, P), np.nan, dtype=np.float32)
+    z = np.full((M, P), np.nan, dtype=np.float32)
+    order = np.argsort(inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.empty(n, dtype=np.int64)
+    slot[order] = np.arange(n) - np.repeat(starts, counts)
+    x[inverse, slot] = data[:, col["x_mm"]]
+    z[inverse, slot] = data[:, col["z_mm"]]
+    per_profile = {}
+    for name in ("theta_rad", "t_s") + (("station",) if "station" in col else ()):
+        v = data[:, col[name]]
+        first = np.full(M, np.nan)
+        first[inverse[order[starts]]] = v[order[starts]]
+        bad = np.flatnonzero(v != first[inverse])
+        if bad.size:
+            raise ArchiveError(f"{p}: line {rows[bad[0]][0]}, column {name!r}: value differs from the first row of profile {prof[bad[0]]}; expected one value per profile")
+        per_profile[name] = first
+    T_tl = np.eye(4)[None] if T_table_laser_nominal is None else np.asarray(T_table_laser_nominal, dtype=np.float64)
+    if T_tl.shape == (4, 4):
+        T_tl = T_tl[None]
+    station = per_profile.get("station", np.zeros(M)).astype(np.int32)
+    t = per_profile["t_s"]
+    dx = np.nanmedian(np.abs(np.diff(x, axis=1))) if P > 1 and np.isfinite(np.diff(x, axis=1)).any() else 0.0
+    dt = np.median(np.diff(t)) if M > 1 else 0.0
+    scanner_attrs = {
+        "model": "imported profile CSV",
+        "mount": mount,
+        "points_per_profile": P,
+        "x_pitch_mm": float(dx),
+        "z_resolution_mm": 0.0,
+        "line_rate_hz": float(1.0 / dt) if dt > 0 else 0.0,
+    }
+    scanner_attrs.update(scanner or {})
+    scanner_attrs["points_per_profile"] = P
+    th = per_profile["theta_rad"]
+    speed = float(np.median(np.diff(th)) / dt) if M > 1 and dt > 0 else 0.0
+    stage_attrs = {"model": "unknown", "nominal_speed_rad_s": speed}
+    stage_attrs.update(stage or {})
+    scan = Scan(
+        x=x, z=z, t=t, theta=th, station=station, T_table_laser_nominal=T_tl, scanner=scanner_attrs,
+        stage=stage_attrs, part_name=part_name, cad=cad,
+        T_stage_part0_nominal=np.eye(4) if T_stage_part0_nominal is None else np.asarray(T_stage_part0_nominal, dtype=np.float64),
+        kind=kind, description=description or f"imported from {p.name}", created="1970-01-01T00:00:00Z", path=p,
+    )
+    try:
+        validate_scan(scan)
+    except InputError as exc:
+        raise ArchiveError(f"{p}: {exc}") from None
+    return scan
+
+
+def write_profile_csv(path: str | os.PathLike[str], scan) -> None:
+    """Export a :class:`~cvrepair_rs.archive.Scan` in the profile CSV format of
+    :func:`read_profile_csv` (invalid points written as empty cells), atomically."""
+    M, P = scan.x.shape
+    with atomic_write(path, "w") as fh:
+        fh.write("# cvrepair profile export: laser-frame mm, stage angle rad, time s\n")
+        fh.write(",".join(PROFILE_CSV_COLUMNS) + ",station\n")
+        for m in range(M):
+            th, t, st = float(scan.theta[m]), float(scan.t[m]), int(scan.station[m])
+            for i in range(P):
+                xv, zv = scan.x[m, i], scan.z[m, i]
+                xs = "" if not np.isfinite(xv) else repr(float(xv))
+                zs = "" if not np.isfinite(zv) else repr(float(zv))
+                fh.write(f"{m},{xs},{zs},{th!r},{t!r},{st}\n")
+
+
+# --------------------------------------------------------------------------------------------
+# Point clouds: PLY (binary little-endian), XYZ, CSV out; PLY / PCD (ascii) / XYZ in
+# --------------------------------------------------------------------------------------------
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_PLY_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+
+
+def write_ply(
+    path: str | os.PathLike[str],
+    points: np.ndarray,
+    *,
+    normals: np.ndarray | None = None,
+    scalars: dict[str, np.ndarray] | None = None,
+    comment: str = "",
+) -> None:
+    """Write a point cloud as binary little-endian PLY, atomically.
+
+    ``points`` (N, 3) mm are stored as double (micrometres survive at hundreds of mm),
+    ``normals`` (N, 3) as float ``nx ny nz``, each ``scalars`` entry (N,) as its own vertex
+    property (integers keep an integer type, everything else float), e.g. ``deviation``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"{path}: points must be (N, 3), got shape {pts.shape}")
+    n = pts.shape[0]
+    fields: list[tuple[str, str, np.ndarray]] = [("x", "f8", pts[:, 0]), ("y", "f8", pts[:, 1]), ("z", "f8", pts[:, 2])]
+    if normals is not None:
+        nrm = np.asarray(normals, dtype=np.float32)
+        if nrm.shape != (n, 3):
+            raise InputError(f"{path}: normals must be ({n}, 3), got {nrm.shape}")
+        fields += [("nx", "f4", nrm[:, 0]), ("ny", "f4", nrm[:, 1]), ("nz", "f4", nrm[:, 2])]
+    for name, values in (scalars or {}).items():
+        arr = np.asarray(values)
+        if arr.shape != (n,):
+            raise InputError(f"{path}: scalar {name!r} must be ({n},), got {arr.shape}")
+        if not name.isidentifier():
+            raise InputError(f"{path}: scalar name {name!r} must be an identifier (no spaces)")
+        code = arr.dtype.str[1:] if arr.dtype.kind in "iu" and arr.dtype.itemsize <= 4 else "f4"
+        fields.append((name, code, arr))
+    dtype = np.dtype([(name, "<" + code) for name, code, _ in fields])
+    rec = np.empty(n, dtype=dtype)
+    for name, _, values in fields:
+        rec[name] = values
+    header = ["ply", "format binary_little_endian 1.0"]
+    if comment:
+        header += [f"comment {line}" for line in comment.splitlines()]
+    header.append(f"element vertex {n}")
+    header += [f"property {_PLY_NAMES[code]} {name}" for name, code, _ in fields]
+    header.append("end_header")
+    with atomic_write(path, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(rec.tobytes())
+
+
+def write_xyz(path: str | os.PathLike[str], points: np.ndarray, *, normals: np.ndarray | None = None) -> None:
+    """Write ``x y z [nx ny nz]`` per line (mm, 9 decimals: below a nanometre), atomically."""
+    pts = np.asarray(points, dtype=np.float64)
+    cols = pts if normals is None else np.hstack([pts, np.asarray(normals, dtype=np.float64)])
+    with atomic_write(path, "w") as fh:
+        np.savetxt(fh, cols, fmt="%.9f")
+
+
+def write_csv_cloud(
+    path: str | os.PathLike[str], points: np.ndarray, *, normals: np.ndarray | None = None,
+    scalars: dict[str, np.ndarray] | None = None,
+) -> None:
+    """Write a cloud as CSV with header ``x_mm,y_mm,z_mm[,nx,ny,nz][,<scalar>...]``, atomically."""
+    pts = np.asarray(points, dtype=np.float64)
+    names = ["x_mm", "y_mm", "z_mm"]
+    cols = [pts]
+    if normals is not None:
+        names += ["nx", "ny", "nz"]
+        cols.append(np.asarray(normals, dtype=np.float64))
+    for key, val in (scalars or {}).items():
+        names.append(key)
+        cols.append(np.asarray(val, dtype=np.float64)[:, None])
+    with atomic_write(path, "w") as fh:
+        np.savetxt(fh, np.hstack(cols), fmt="%.9g", delimiter=",", header=",".join(names), comments="")
+
+
+def write_cloud(path: str | os.PathLike[str], cloud) -> None:
+    """Write a :class:`~cvrepair_rs.reconstruct.Cloud` by extension: ``.ply`` (with normals,
+    scalars and the provenance ``profile``/``index``/``station``), ``.xyz``, ``.csv``."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    scalars = {"profile": np.asarray(cloud.profile, dtype=np.int32), "index": np.asarray(cloud.index, dtype=np.int32),
+               "station": np.asarray(cloud.station, dtype=np.int32), "theta": np.asarray(cloud.theta, dtype=np.float64)}
+    scalars.update(cloud.scalars or {})
+    if ext == ".ply":
+        write_ply(p, cloud.points, normals=cloud.normals, scalars=scalars, comment=f"frame {cloud.frame}\nunits mm")
+    elif ext == ".xyz":
+        write_xyz(p, cloud.points, normals=cloud.normals)
+    elif ext == ".csv":
+        write_csv_cloud(p, cloud.points, normals=cloud.normals, scalars=scalars)
+    else:
+        raise InputError(f"{p}: unknown cloud format {ext!r}; expected .ply, .xyz or .csv")
+
+
+def read_ply(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read the vertex element of a PLY file (ascii or binary, any endianness).
+
+    Returns ``{"points": (N,3) float64, "normals": (N,3) or None, "scalars": {name: (N,)},
+    "comments": [str]}``. Errors name the file and what is malformed.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{p}: PLY file not found") from None
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise InputError(f"{p}: not a PLY file (expected 'ply' magic and an 'end_header' line)")
+    nl = raw.find(b"\n", end)
+    header = raw[:end].decode("ascii", errors="replace").splitlines()
+    body = raw[nl + 1:]
+    fmt = None
+    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
+    comments = []
+    for line in header[1:]:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            fmt = tok[1]
+        elif tok[0] == "comment":
+            comments.append(line[8:])
+        elif tok[0] == "element":
+            elements.append((tok[1], int(tok[2]), []))
+        elif tok[0] == "property":
+            if not elements:
+                raise InputError(f"{p}: property before any element in PLY header")
+            if tok[1] == "list":
+                elements[-1][2].append((tok[-1], "list:" + tok[2] + ":" + tok[3]))
+            else:
+                if tok[1] not in _PLY_TYPES:
+                    raise InputError(f"{p}: unknown PLY property type {tok[1]!r}")
+                elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{p}: unsupported PLY format {fmt!r}")
+    if not elements or elements[0][0] != "vertex":
+        raise InputError(f"{p}: PLY has no leading 'vertex' element")
+    _, n, props = elements[0]
+    if any(code.startswith("list") for _, code in props):
+        raise InputError(f"{p}: list properties in the vertex element are not supported")
+    names = [name for name, _ in props]
+    for axis in "xyz":
+        if axis not in names:
+            raise InputError(f"{p}: vertex element lacks property {axis!r}")
+    if fmt == "ascii":
+        text = body.decode("ascii", errors="replace").split("\n")[:n]
+        try:
+            table = np.array([[float(v) for v in ln.split()[: len(props)]] for ln in text], dtype=np.float64)
+        except ValueError as exc:
+            raise InputError(f"{p}: bad ascii PLY vertex data ({exc})") from None
+        if table.shape != (n, len(props)):
+            raise InputError(f"{p}: expected {n} vertex lines of {len(props)} values")
+        cols = {name: table[:, i] for i, name in enumerate(names)}
+    else:
+        end_char = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(name, end_char + code) for name, code in props])
+        if len(body) < n * dtype.itemsize:
+            raise InputError(f"{p}: PLY is truncated: {len(body)} bytes of vertex data, expected {n * dtype.itemsize}")
+        rec = np.frombuffer(body, dtype=dtype, count=n)
+        cols = {name: rec[name].astype(np.float64) if rec[name].dtype.kind == "f" else rec[name].astype(np.int64) for name in names}
+    points = np.ascontiguousarray(np.column_stack([cols.pop(a) for a in "xyz"]).astype(np.float64))
+    normals = None
+    if all(k in cols for k in ("nx", "ny", "nz")):
+        normals = np.ascontiguousarray(np.column_stack([cols.pop(k) for k in ("nx", "ny", "nz")]).astype(np.float64))
+    return {"points": points, "normals": normals, "scalars": cols, "comments": comments}
+
+
+def read_pcd_ascii(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read an ASCII PCD file (``DATA ascii``): fields x y z, optional normal_x/y/z, others as
+    scalars. Same return structure as :func:`read_ply`."""
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8", errors="replace").splitlines()
+    except FileNotFoundError:
+        raise InputError(f"{p}: PCD file not found") from None
+    fields: list[str] = []
+    data_at = None
+    for i, line in enumerate(lines):
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        if tok[0] == "FIELDS":
+            fields = tok[1:]
+        elif tok[0] == "DATA":
+            if tok[1] != "ascii":
+                raise InputError(f"{p}: PCD DATA {tok[1]} not supported; expected DATA ascii")
+            data_at = i + 1
+            break
+    if data_at is None or not fields:
+        raise InputError(f"{p}: not a PCD file (expected FIELDS and DATA ascii header lines)")
+    for axis in "xyz":
+        if axis not in fields:
+            raise InputError(f"{p}: PCD FIELDS lacks {axis!r}")
+    rows = [ln.split() for ln in lines[data_at:] if ln.strip()]
+    try:
+        table = np.array(rows, dtype=np.float64).reshape(len(rows), len(fields))
+    except ValueError as exc:
+        raise InputError(f"{p}: bad PCD data ({exc})") from None
+    cols = {name: table[:, i] for i, name in enumerate(fields)}
+    points = np.ascontiguousarray(np.column_stack([cols.pop(a) for a in "xyz"]))
+    normals = None
+    if all(f"normal_{a}" in cols for a in "xyz"):
+        normals = np.ascontiguousarray(np.column_stack([cols.pop(f"normal_{a}") for a in "xyz"]))
+    return {"points": points, "normals": normals, "scalars": cols, "comments": []}
+
+
+def read_xyz(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read whitespace- or comma-separated ``x y z [nx ny nz]`` lines (``#`` comments)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{p}: XYZ file not found") from None
+    rows = [ln.replace(",", " ").split() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    try:
+        table = np.array(rows, dtype=np.float64)
+    except ValueError as exc:
+        raise InputError(f"{p}: XYZ lines must hold 3 or 6 numbers each ({exc})") from None
+    if table.ndim != 2 or table.shape[1] not in (3, 6):
+        raise InputError(f"{p}: XYZ lines must hold 3 or 6 numbers each")
+    normals = np.ascontiguousarray(table[:, 3:6]) if table.shape[1] == 6 else None
+    return {"points": np.ascontiguousarray(table[:, :3]), "normals": normals, "scalars": {}, "comments": []}
+
+
+def read_points(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a point cloud by extension (.ply, .pcd ascii, .xyz/.txt/.csv); see :func:`read_ply`."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext == ".ply":
+        return read_ply(p)
+    if ext == ".pcd":
+        return read_pcd_ascii(p)
+    if ext in (".xyz", ".txt", ".csv", ".pts"):
+        if ext == ".csv":
+            first = p.read_text(encoding="utf-8").split("\n", 1)[0]
+            if first.startswith("x_mm"):
+                table = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+                names = first.strip().split(",")
+                cols = {n: table[:, i] for i, n in enumerate(names)}
+                pts = np.column_stack([cols.pop(k) for k in ("x_mm", "y_mm", "z_mm")])
+                nrm = np.column_stack([cols.pop(k) for k in ("nx", "ny", "nz")]) if "nx" in cols else None
+                return {"points": np.ascontiguousarray(pts), "normals": nrm, "scalars": cols, "comments": []}
+        return read_xyz(p)
+    raise InputError(f"{p}: unknown point-cloud format {ext!r}; expected .ply, .pcd, .xyz or .csv")
+
+
+# --------------------------------------------------------------------------------------------
+# Meshes
+# --------------------------------------------------------------------------------------------
+
+
+def load_mesh(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Load a triangle mesh (STL, OBJ, PLY, via trimesh) as ``(vertices (V,3) float64 mm,
+    faces (F,3) int64)`` in the file's own frame. Scenes are merged into one mesh.
+
+    Raises :class:`InputError` naming the file when it is missing, unreadable or has no faces.
+    """
+    import trimesh
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: mesh file not found")
+    if p.suffix.lower() not in (".stl", ".obj", ".ply", ".off", ".glb", ".gltf"):
+        raise InputError(f"{p}: unsupported mesh format {p.suffix!r}; expected .stl, .obj or .ply")
+    try:
+        mesh = trimesh.load(p, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise InputError(f"{p}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    faces = np.asarray(getattr(mesh, "faces", np.empty((0, 3))), dtype=np.int64)
+    verts = np.asarray(getattr(mesh, "vertices", np.empty((0, 3))), dtype=np.float64)
+    if faces.ndim != 2 or faces.shape[0] == 0:
+        raise InputError(f"{p}: mesh has no triangles (expected a triangle mesh)")
+    if not np.all(np.isfinite(verts)):
+        raise InputError(f"{p}: mesh has non-finite vertex coordinates")
+    return np.ascontiguousarray(verts), np.ascontiguousarray(faces)
+
+
+def native_mesh(mesh):
+    """Build the native BVH mesh (``_native.Mesh``) from a trimesh.Trimesh, a ``(vertices,
+    faces)`` pair, or a mesh file path. Vertices in mm, in the mesh's own frame."""
+    from cvrepair_rs import _native
+
+    if isinstance(mesh, (str, os.PathLike)):
+        verts, faces = load_mesh(mesh)
+    elif isinstance(mesh, tuple):
+        verts, faces = mesh
+    else:
+        verts, faces = mesh.vertices, mesh.faces
+    return _native.Mesh(np.ascontiguousarray(verts, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64))
+
+
+def write_stl(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Write a binary STL (float32 per the format) atomically and deterministically (fixed
+    80-byte header, normals from the vertex order)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    rec = np.zeros(len(f), dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")]))
+    rec["n"] = n
+    rec["v"] = tri
+    header = b"cvrepair binary STL, units mm".ljust(80, b" ")
+    with atomic_write(path, "wb") as fh:
+        fh.write(header)
+        fh.write(np.uint32(len(f)).tobytes())
+        fh.write(rec.tobytes())
