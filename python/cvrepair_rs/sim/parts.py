@@ -1,0 +1,256 @@
+"""Simulated workpieces: turned parts as triangle meshes in their own frame P, with exact truth.
+
+Every part is turned about +x_P, from x_P = 0 (chuck face) to ``length``; a surface point at
+angle ``theta`` (right-handed about +x_P, 0 along +y_P) and axial position x is
+``(x, r cos theta, r sin theta)``. Defects and holes are radial height fields ``r(theta, x)``
+over the nominal radius R, meshed on tensor grids refined where the geometry changes, so the
+mesh's faceting error stays far below the scanner's noise (numbers in docs/simulator.md).
+
+Truth (volume, centroid, area, maximum height of each defect; marker hole centres) is computed
+from the analytic height field itself, not from the mesh.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from cvrepair_rs.sim.config import PartsConfig
+
+HeightField = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class Part:
+    """A workpiece: ``mesh`` as manufactured (what the scanner sees, defects included) and
+    ``cad`` the nominal shape written beside the archives, both in frame P, mm.
+
+    ``lateral_faces`` marks the faces lying on the analytic cylinder r = ``radius_mm`` (the
+    scanner refines those hits onto the exact surface). ``defects`` holds one dict per defect
+    (kind, centroid_P, volume_mm3, max_height_mm, area_mm2); ``markers`` the hole truth.
+    """
+
+    name: str
+    mesh: trimesh.Trimesh
+    cad: trimesh.Trimesh
+    cad_file: str
+    radius_mm: float
+    length_mm: float
+    lateral_faces: np.ndarray | None = None
+    defects: list[dict] = field(default_factory=list)
+    markers: dict | None = None
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def graded_samples(lo: float, hi: float, coarse: float, fine: float, bands: list[tuple[float, float]]) -> np.ndarray:
+    """Sorted samples over [lo, hi] with spacing ``fine`` inside ``bands`` and ``coarse``
+    elsewhere (each piece split evenly so no gap exceeds its spacing)."""
+    edges = sorted({lo, hi, *[min(max(b, lo), hi) for band in bands for b in band]})
+    out = [np.array([lo])]
+    for a, b in zip(edges[:-1], edges[1:]):
+        if b <= a:
+            continue
+        mid = 0.5 * (a + b)
+        inside = any(b0 <= mid <= b1 for b0, b1 in bands)
+        step = fine if inside else coarse
+        n = max(1, int(np.ceil((b - a) / step - 1e-9)))
+        out.append(np.linspace(a, b, n + 1)[1:])
+    return np.unique(np.concatenate(out))
+
+
+def turned_mesh(
+    radius: float,
+    thetas: np.ndarray,
+    xs: np.ndarray,
+    dr: np.ndarray | None = None,
+    inner_radius: float | None = None,
+) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """Closed, outward-oriented mesh of a turned surface ``r = radius + dr[j, k]`` sampled at
+    ``thetas[j]`` (periodic, in [0, 2 pi)) and ``xs[k]``, capped by discs (solid) or annuli to
+    the bore ``inner_radius`` (pipe). Returns the mesh and a (F,) bool mask of outer faces."""
+    n, m = len(thetas), len(xs)
+    r = np.full((n, m), float(radius)) if dr is None else radius + dr
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    outer = np.stack([np.broadcast_to(xs[None, :], (n, m)), r * c, r * s], axis=-1).reshape(-1, 3)
+    idx = np.arange(n * m).reshape(n, m)
+    a, b = idx[:, :-1], np.roll(idx, -1, axis=0)[:, :-1]
+    cc, d = np.roll(idx, -1, axis=0)[:, 1:], idx[:, 1:]
+    faces = [np.stack([a, b, cc], -1).reshape(-1, 3), np.stack([a, cc, d], -1).reshape(-1, 3)]
+    n_outer = sum(len(f) for f in faces)
+    verts = [outer]
+    o0, oL = idx[:, 0], idx[:, -1]
+    o0n, oLn = np.roll(o0, -1), np.roll(oL, -1)
+    base = n * m
+    if inner_radius is None:
+        centres = np.array([[xs[0], 0.0, 0.0], [xs[-1], 0.0, 0.0]])
+        verts.append(centres)
+        c0, cL = np.full(n, base), np.full(n, base + 1)
+        faces += [np.stack([c0, o0n, o0], -1), np.stack([cL, oL, oLn], -1)]
+    else:
+        ring = np.stack([np.zeros(n), inner_radius * np.cos(thetas), inner_radius * np.sin(thetas)], -1)
+        verts += [ring + [xs[0], 0, 0], ring + [xs[-1], 0, 0]]
+        i0, iL = base + np.arange(n), base + n + np.arange(n)
+        i0n, iLn = np.roll(i0, -1), np.roll(iL, -1)
+        # bore: inward-facing (reverse winding of an outer surface)
+        faces += [np.stack([i0, iLn, i0n], -1), np.stack([i0, iL, iLn], -1)]
+        # end annuli: -x at x = xs[0], +x at x = xs[-1]
+        faces += [np.stack([o0, i0n, o0n], -1), np.stack([o0, i0, i0n], -1)]
+        faces += [np.stack([oL, oLn, iLn], -1), np.stack([oL, iLn, iL], -1)]
+    F = np.concatenate(faces).astype(np.int64)
+    mesh = trimesh.Trimesh(np.concatenate(verts), F, process=False)
+    lateral = np.zeros(len(F), dtype=bool)
+    lateral[:n_outer] = True
+    return mesh, lateral
+
+
+def _bump(theta: np.ndarray, x: np.ndarray, R: float, centre: tuple[float, float], semi: tuple[float, float]) -> np.ndarray:
+    """(1 - q)^2 on the unwrapped surface, q = ((x-x0)/a)^2 + ((R dtheta)/b)^2 < 1: a smooth
+    (C1) blob of unit height and elliptic footprint."""
+    x0, th0 = centre
+    a, b = semi
+    q = ((x - x0) / a) ** 2 + ((R * _wrap(theta - th0)) / b) ** 2
+    return np.where(q < 1.0, (1.0 - np.minimum(q, 1.0)) ** 2, 0.0)
+
+
+def _defect_truth(kind: str, R: float, h: HeightField, centre: tuple[float, float], semi: tuple[float, float], peak: float) -> dict:
+    """Integrate the radial height field h (mm, + outward) over its footprint on a fine grid.
+
+    The region between the nominal radius R and R + h has volume dV = |((R+h)^2 - R^2) / 2|
+    dtheta dx; the centroid integrates the cylindrical volume element. The volume also has the
+    closed form pi a b (H/3 +- H^2/(10 R)) for the (1-q)^2 blob, used by the tests as a check.
+    """
+    a, b = semi
+    x0, th0 = centre
+    n = 1601
+    xs = np.linspace(x0 - a, x0 + a, n)
+    dth = b / R
+    ths = np.linspace(th0 - dth, th0 + dth, n)
+    TH, X = np.meshgrid(ths, xs, indexing="ij")
+    H = h(TH, X)
+    r_in, r_out = np.minimum(R, R + H), np.maximum(R, R + H)
+    w = np.full(n, 1.0)
+    w[0] = w[-1] = 0.5
+    W = np.outer(w, w) * (xs[1] - xs[0]) * (ths[1] - ths[0])  # trapezoid weights
+    dV = (r_out**2 - r_in**2) / 2.0 * W
+    V = dV.sum()
+    m_r = (r_out**3 - r_in**3) / 3.0 * W  # integral of r * r dr
+    cx = (X * dV).sum() / V
+    cy = (np.cos(TH) * m_r).sum() / V
+    cz = (np.sin(TH) * m_r).sum() / V
+    return {
+        "kind": kind,
+        "centroid_P": np.array([cx, cy, cz]),
+        "volume_mm3": float(V),
+        "max_height_mm": float(peak),
+        "area_mm2": float(np.pi * a * b),
+        "volume_closed_form_mm3": float(np.pi * a * b * (peak / 3 + (1 if kind == "excess" else -1) * peak**2 / (10 * R))),
+        "centre_x_theta": (float(x0), float(th0)),
+        "semi_axes_mm": (float(a), float(b)),
+    }
+
+
+def standard_cylinder(cfg: PartsConfig) -> Part:
+    """The calibration standard: a solid cylinder r = ``radius_mm``, faceting error
+    R (1 - cos(pi / n)) (1.2e-4 mm for r = 25 and n = 1024); scanner hits on its lateral faces
+    are refined onto the exact cylinder."""
+    n = cfg.cylinder_sections
+    thetas = np.arange(n) * (2 * np.pi / n)
+    mesh, lateral = turned_mesh(cfg.radius_mm, thetas, np.array([0.0, cfg.length_mm]))
+    return Part("standard_cylinder", mesh, mesh, "standard_cylinder.stl", cfg.radius_mm, cfg.length_mm, lateral_faces=lateral)
+
+
+def _defect_part(cfg: PartsConfig, name: str, cad_file: str, kind: str, centre, semi, peak, inner) -> Part:
+    R, L = cfg.radius_mm, cfg.length_mm
+    sign = 1.0 if kind == "excess" else -1.0
+
+    def h(theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return sign * peak * _bump(theta, x, R, centre, semi)
+
+    x0, th0 = centre
+    a, b = semi
+    coarse_th = 0.5 / R
+    th_band = (th0 - 1.05 * b / R, th0 + 1.05 * b / R)
+    bands = [(t % (2 * np.pi), t % (2 * np.pi) + (th_band[1] - th_band[0])) for t in [th_band[0]]]
+    thetas = graded_samples(0.0, 2 * np.pi, coarse_th, cfg.grid_mm / R, bands + [(bands[0][0] - 2 * np.pi, bands[0][1] - 2 * np.pi)])
+    thetas = thetas[thetas < 2 * np.pi - 1e-12]
+    xs = graded_samples(0.0, L, 2.0, cfg.grid_mm, [(x0 - 1.05 * a, x0 + 1.05 * a)])
+    TH, X = np.meshgrid(thetas, xs, indexing="ij")
+    mesh, lateral = turned_mesh(R, thetas, xs, h(TH, X), inner_radius=inner)
+    cad, _ = turned_mesh(R, thetas, xs, None, inner_radius=inner)
+    truth = _defect_truth(kind, R, h, centre, semi, peak)
+    return Part(name, mesh, cad, cad_file, R, L, lateral_faces=None, defects=[truth])
+
+
+def clay_lump_pipe(cfg: PartsConfig) -> Part:
+    """A pipe (bore ``pipe_inner_radius_mm``) with the paper's clay lump: a smooth blob of
+    height ``lump_height_mm`` and elliptic footprint; the CAD is the plain pipe."""
+    return _defect_part(cfg, "pipe", "pipe.stl", "excess", cfg.lump_centre, cfg.lump_semi_axes_mm,
+                        cfg.lump_height_mm, cfg.pipe_inner_radius_mm)
+
+
+def dent_part(cfg: PartsConfig) -> Part:
+    """A solid shaft with a worn patch (missing material) of depth ``dent_depth_mm``."""
+    return _defect_part(cfg, "dent_part", "dent_part.stl", "missing", cfg.dent_centre, cfg.dent_semi_axes_mm,
+                        cfg.dent_depth_mm, None)
+
+
+#: Marker hole layout: 4 axial rows x 4 angles, (x mm, theta rad).
+def marker_layout(cfg: PartsConfig) -> np.ndarray:
+    """(16, 2) hole positions (x mm, theta rad) in P: rows at 20/40/60/80 % of the length,
+    at theta 0.2 + k pi/2, staggered per row by nothing (a tensor grid keeps the mesh small)."""
+    L = cfg.length_mm
+    rows = np.array([0.2, 0.4, 0.6, 0.8]) * L
+    angles = 0.2 + np.arange(4) * np.pi / 2
+    return np.array([(x, t) for x in rows for t in angles])
+
+
+def marker_part(cfg: PartsConfig) -> Part:
+    """The eye-to-hand marker part: a solid shaft with 16 flat-bottomed radial holes
+    (``hole_diameter_mm``, ``hole_depth_mm`` below the surface at the hole axis).
+
+    A surface point (theta, x) lies in hole i when (x - x_i)^2 + R^2 sin^2(theta - theta_i) <
+    (d/2)^2 (distance to the hole axis); the floor is the plane at R - depth along the hole axis,
+    r = (R - depth) / cos(theta - theta_i). The CAD includes the holes (they are nominal)."""
+    R, L = cfg.radius_mm, cfg.length_mm
+    rad = cfg.hole_diameter_mm / 2
+    layout = marker_layout(cfg)
+    margin = rad + 0.6
+
+    def h(theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+        out = np.zeros(np.broadcast(theta, x).shape)
+        for x0, t0 in layout:
+            dth = _wrap(theta - t0)
+            inside = ((x - x0) ** 2 + (R * np.sin(dth)) ** 2 < rad**2) & (np.cos(dth) > 0)
+            floor = (R - cfg.hole_depth_mm) / np.cos(np.where(inside, dth, 0.0)) - R
+            out = np.where(inside, floor, out)
+        return out
+
+    th_bands = []
+    for t0 in np.unique(layout[:, 1]):
+        w = np.arcsin(min(1.0, margin / R))
+        th_bands.append((t0 - w, t0 + w))
+    thetas = graded_samples(0.0, 2 * np.pi, 0.5 / R, cfg.hole_grid_mm / R, th_bands)
+    thetas = thetas[thetas < 2 * np.pi - 1e-12]
+    xs = graded_samples(0.0, L, 2.0, cfg.hole_grid_mm, [(x0 - margin, x0 + margin) for x0 in np.unique(layout[:, 0])])
+    TH, X = np.meshgrid(thetas, xs, indexing="ij")
+    mesh, _ = turned_mesh(R, thetas, xs, h(TH, X))
+    x0, t0 = layout[:, 0], layout[:, 1]
+    centres = np.stack([x0, R * np.cos(t0), R * np.sin(t0)], -1)
+    axes = np.stack([np.zeros_like(t0), np.cos(t0), np.sin(t0)], -1)
+    markers = {"centres_P": centres, "axes_P": axes, "diameter_mm": cfg.hole_diameter_mm, "depth_mm": cfg.hole_depth_mm,
+               "layout": layout}
+    return Part("marker_part", mesh, mesh, "marker_part.stl", R, L, lateral_faces=None, markers=markers)
+
+
+PART_BUILDERS: dict[str, Callable[[PartsConfig], Part]] = {
+    "standard_cylinder": standard_cylinder,
+    "pipe": clay_lump_pipe,
+    "dent_part": dent_part,
+    "marker_part": marker_part,
+}

@@ -1,0 +1,205 @@
+"""The laser line-profile scanner: fan rays, triangulation shadowing, dropouts and artefacts.
+
+In the laser frame L (docs/frames.md) the emitter is at e = (0, 0, S) (S = standoff) and ray i
+of the fan heads for (x_i, 0, 0) on the reference plane, x_i = (i - (P-1)/2) * pitch; so a point
+at depth z has x = x_i (S - z) / S (the fan geometry). The camera, at c = (0, b, S) off the laser
+plane (a camera inside the plane would see it edge-on), must see the lit point: the segment from
+the point to c must be free of the part (``_native.segments_occluded``) and the surface must face
+both the laser and the camera. All rays of all profiles are cast in one native call against the
+part's BVH in P, each profile's rays mapped there by its own ``T_part_laser``.
+
+Artefacts, each from its physical cause:
+- grazing dropout: probability rising linearly from 0 at ``grazing_start_deg`` to 1 at
+  ``grazing_end_deg`` of max(incidence angle, viewing angle);
+- random dropouts (``dropout_prob``), out-of-range depths (|z| > range / 2) -> NaN;
+- mixed pixels at steps: where neighbouring depths jump by more than the local slopes predict
+  (``step_threshold_mm``), the spot straddles the edge and, with ``mixed_pixel_prob``, one of the
+  two points reports a depth between the two levels; marked in the spike mask;
+- isolated spikes (multipath, speckle) with ``speckle_prob``; marked in the spike mask;
+- small false features where the surface normal turns by more than ``false_feature_angle_deg``
+  between neighbours without a step: a bump of ``false_feature_height_mm`` toward the scanner;
+- Gaussian z (and x) noise, then z quantization to ``z_quantum_mm``.
+With ``SimConfig.ideal`` the random ones are off and hits on analytic surfaces are exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cvrepair_rs import _native
+from cvrepair_rs.sim.config import ScannerConfig
+from cvrepair_rs.sim.parts import Part
+
+
+@dataclass
+class ProfileData:
+    """Simulated profiles: x, z (M, P) float64 mm in L (NaN invalid), masks (M, P) uint8,
+    intensity (M, P) uint16 or None."""
+
+    x: np.ndarray
+    z: np.ndarray
+    spike_mask: np.ndarray
+    false_feature_mask: np.ndarray
+    intensity: np.ndarray | None
+
+
+def fan(cfg: ScannerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Emitter e (3,), unit ray directions (P, 3) and reference-plane x_i (P,), all in L."""
+    P = cfg.points_per_profile
+    xi = (np.arange(P) - (P - 1) / 2.0) * cfg.x_pitch_mm
+    e = np.array([0.0, 0.0, cfg.standoff_mm])
+    d = np.stack([xi, np.zeros(P), np.full(P, -cfg.standoff_mm)], -1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return e, d, xi
+
+
+def _refine_cylinder(o: np.ndarray, d: np.ndarray, toi: np.ndarray, radius: float) -> np.ndarray:
+    """Exact first crossing of rays (unit d) with the cylinder y^2 + z^2 = R^2 (frame P),
+    replacing a faceted hit's distance; keeps the mesh value where the ray misses the cylinder."""
+    a = d[:, 1] ** 2 + d[:, 2] ** 2
+    b = 2 * (o[:, 1] * d[:, 1] + o[:, 2] * d[:, 2])
+    c = o[:, 1] ** 2 + o[:, 2] ** 2 - radius**2
+    disc = b * b - 4 * a * c
+    ok = (disc >= 0) & (a > 0)
+    sq = np.sqrt(np.where(ok, disc, 0.0))
+    # numerically stable root (Numerical Recipes): q = -(b + sign(b) sqrt(disc)) / 2
+    q = -0.5 * (b + np.copysign(sq, b))
+    t1 = np.where(q != 0, c / np.where(q != 0, q, 1.0), np.inf)
+    t2 = q / np.where(a > 0, a, 1.0)
+    t = np.where((t1 > 0) & ((t1 < t2) | (t2 <= 0)), t1, t2)
+    good = ok & (t > 0) & np.isfinite(t) & (np.abs(t - toi) < 1.0)
+    return np.where(good, t, toi)
+
+
+def scan_profiles(
+    part: Part,
+    mesh: _native.Mesh,
+    T_part_laser: np.ndarray,
+    cfg: ScannerConfig,
+    rng: np.random.Generator,
+) -> ProfileData:
+    """Simulate M profiles of ``part`` seen from the laser poses ``T_part_laser`` (M, 4, 4)
+    (laser frame L -> part frame P at each profile's instant). Returns laser-frame x, z (mm)."""
+    M = T_part_laser.shape[0]
+    e_L, d_L, xi = fan(cfg)
+    P = d_L.shape[0]
+    R = T_part_laser[:, :3, :3]
+    origin = np.einsum("mij,j->mi", R, e_L) + T_part_laser[:, :3, 3]  # (M, 3)
+    dirs = np.einsum("mij,pj->mpi", R, d_L)  # (M, P, 3)
+    o_flat = np.ascontiguousarray(np.repeat(origin, P, axis=0))
+    d_flat = np.ascontiguousarray(dirs.reshape(-1, 3))
+    max_toi = cfg.standoff_mm + cfg.measuring_range_mm  # beyond the range nothing can be valid
+    toi, face, normal = _native.cast_rays(mesh, o_flat, d_flat, max_toi)
+    hit = np.isfinite(toi)
+    if part.lateral_faces is not None:
+        on_cyl = hit & part.lateral_faces[np.where(hit, face, 0)]
+        if on_cyl.any():
+            toi = toi.copy()
+            toi[on_cyl] = _refine_cylinder(o_flat[on_cyl], d_flat[on_cyl], toi[on_cyl], part.radius_mm)
+            hp = o_flat[on_cyl] + toi[on_cyl, None] * d_flat[on_cyl]
+            nrm = np.zeros_like(hp)
+            nrm[:, 1:] = hp[:, 1:] / np.hypot(hp[:, 1], hp[:, 2])[:, None]
+            normal = normal.copy()
+            normal[on_cyl] = nrm
+    toi_safe = np.where(hit, toi, 0.0)
+    hit_P = o_flat + toi_safe[:, None] * d_flat
+    # back to L: exact inverse of a rigid transform
+    Rt = np.transpose(R, (0, 2, 1))
+    hit_L = np.einsum("mij,mpj->mpi", Rt, hit_P.reshape(M, P, 3) - T_part_laser[:, None, :3, 3])
+    n_L = np.einsum("mij,mpj->mpi", Rt, np.where(hit[:, None], normal, 0.0).reshape(M, P, 3))
+    hit = hit.reshape(M, P)
+    x = hit_L[..., 0].copy()
+    z = hit_L[..., 2].copy()
+    half = cfg.measuring_range_mm / 2
+    valid = hit & (np.abs(z) <= half)
+    # the surface must face the laser and the camera, and the camera's view must be clear
+    c_L = np.array([0.0, cfg.baseline_mm, cfg.standoff_mm])
+    to_cam = c_L - hit_L
+    dist_cam = np.linalg.norm(to_cam, axis=-1)
+    cos_view = np.einsum("mpi,mpi->mp", n_L, to_cam) / np.where(dist_cam > 0, dist_cam, 1.0)
+    cos_inc = -np.einsum("mpi,pi->mp", n_L, d_L)
+    valid &= (cos_view > 0) & (cos_inc > 0)
+    idx = np.flatnonzero(valid.ravel())
+    if idx.size:
+        c_P = np.einsum("mij,j->mi", R, c_L) + T_part_laser[:, :3, 3]
+        ends = np.repeat(c_P, P, axis=0)[idx]
+        occ = _native.segments_occluded(mesh, np.ascontiguousarray(hit_P[idx]), np.ascontiguousarray(ends), 1e-3)
+        vflat = valid.ravel()
+        vflat[idx[occ]] = False
+        valid = vflat.reshape(M, P)
+    angle = np.degrees(np.arccos(np.clip(np.minimum(cos_inc, cos_view), -1, 1)))
+    a0, a1 = cfg.grazing_start_deg, cfg.grazing_end_deg
+    if a1 > a0:
+        p_drop = np.clip((angle - a0) / (a1 - a0), 0.0, 1.0)
+        valid &= rng.random((M, P)) >= p_drop
+    else:
+        valid &= angle <= a1
+    if cfg.dropout_prob > 0:
+        valid &= rng.random((M, P)) >= cfg.dropout_prob
+
+    x[~valid] = np.nan
+    z[~valid] = np.nan
+    spike = np.zeros((M, P), dtype=np.uint8)
+    false_feat = np.zeros((M, P), dtype=np.uint8)
+
+    def along_ray(i_cols: np.ndarray, z_new: np.ndarray) -> np.ndarray:
+        return xi[i_cols] * (cfg.standoff_mm - z_new) / cfg.standoff_mm
+
+    # steps and acute turns between neighbours along each profile
+    nz = np.where(np.abs(n_L[..., 2]) > 1e-9, n_L[..., 2], 1e-9)
+    slope = -n_L[..., 0] / nz  # dz/dx of the surface in the laser plane
+    pair = valid[:, :-1] & valid[:, 1:]
+    dz = z[:, 1:] - z[:, :-1]
+    dx = x[:, 1:] - x[:, :-1]
+    # trapezoid prediction from both normals: exact to third order on smooth surfaces, so only
+    # real discontinuities exceed the threshold
+    mis = np.abs(dz - dx * 0.5 * (slope[:, :-1] + slope[:, 1:]))
+    step = pair & (mis > cfg.step_threshold_mm)
+    cos_turn = np.einsum("mpi,mpi->mp", n_L[:, :-1], n_L[:, 1:])
+    acute = pair & ~step & (cos_turn < np.cos(np.radians(cfg.false_feature_angle_deg)))
+    if cfg.mixed_pixel_prob > 0:
+        mm, pp = np.nonzero(step & (rng.random(step.shape) < cfg.mixed_pixel_prob))
+        which = pp + (rng.random(pp.size) < 0.5)
+        u = rng.uniform(0.2, 0.8, pp.size)
+        free = spike[mm, which] == 0
+        mm, pp, which, u = mm[free], pp[free], which[free], u[free]
+        z_mix = z[mm, pp] + u * (z[mm, pp + 1] - z[mm, pp])
+        z[mm, which] = z_mix
+        x[mm, which] = along_ray(which, z_mix)
+        spike[mm, which] = 1
+    if cfg.false_feature_height_mm > 0:
+        mm, pp = np.nonzero(acute)
+        for k in (0, 1):
+            sel = spike[mm, pp + k] == 0
+            m2, p2 = mm[sel], pp[sel] + k
+            bump = cfg.false_feature_height_mm * rng.uniform(0.5, 1.0, m2.size)
+            z[m2, p2] += bump
+            x[m2, p2] = along_ray(p2, z[m2, p2])
+            false_feat[m2, p2] = 1
+    if cfg.speckle_prob > 0:
+        mm, pp = np.nonzero(valid & (spike == 0) & (rng.random((M, P)) < cfg.speckle_prob))
+        lo, hi = cfg.speckle_height_mm
+        off = rng.uniform(lo, hi, mm.size) * np.where(rng.random(mm.size) < 0.5, -1.0, 1.0)
+        z[mm, pp] += off
+        x[mm, pp] = along_ray(pp, z[mm, pp])
+        spike[mm, pp] = 1
+    if cfg.z_noise_mm > 0:
+        z = z + rng.normal(0.0, cfg.z_noise_mm, z.shape)
+    if cfg.x_noise_mm > 0:
+        x = x + rng.normal(0.0, cfg.x_noise_mm, x.shape)
+    if cfg.z_quantum_mm > 0:
+        z = np.round(z / cfg.z_quantum_mm) * cfg.z_quantum_mm
+    out = ~(np.abs(z) <= half)  # NaN-safe: NaN compares False
+    x[out] = np.nan
+    z[out] = np.nan
+    spike[out] = 0
+    false_feat[out] = 0
+    intensity = None
+    if cfg.intensity:
+        level = 3500.0 * np.clip(cos_inc, 0, 1) * np.clip(cos_view, 0, 1) + 200.0
+        if cfg.z_noise_mm > 0:
+            level = level * rng.uniform(0.9, 1.1, level.shape)
+        intensity = np.where(np.isfinite(z), np.clip(level, 0, 65535), 0).astype(np.uint16)
+    return ProfileData(x=x, z=z, spike_mask=spike, false_feature_mask=false_feat, intensity=intensity)
