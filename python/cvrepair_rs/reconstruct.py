@@ -1,0 +1,268 @@
+"""3-D reconstruction: laser profiles to a point cloud in any frame of the chain, with filters.
+
+The chain is CONVENTIONS' (the paper's Eq. 11 with the misalignment compensated):
+``p_P = inv(T_stage_part0) @ Rx(-theta) @ inv(T_table_stage) @ T_table_laser[station] @ (x, 0, z)``,
+evaluated in Rust (``_native.laser_to_frame``) over all profiles at once; the artefact filters
+(spike / mixed-pixel removal along profiles, statistical outliers, voxel grid, k-NN PCA normals)
+are Rust too. Every output point keeps its provenance: profile, index in the profile, station and
+the profile's theta.
+
+Which poses to use comes from :func:`poses_for`: the calibration's entry for the archive's mount
+(else the archive's nominal pose, with a warning), the part's mounting from a mounting file, else
+from the calibration when the archive's part is the calibration's standard part, else nominal.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cvrepair_rs import _native
+from cvrepair_rs.archive import Scan
+from cvrepair_rs.errors import CalibrationError, InputError
+from cvrepair_rs.frames import check_transform
+
+FRAMES = ("laser", "table", "stage", "part")
+
+
+class FilterParams(BaseModel):
+    """Artefact filters applied by :func:`reconstruct` (lengths mm)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    spikes: bool = Field(True, description="remove spikes and mixed pixels along each profile")
+    spike_window: int = Field(3, ge=2, le=32, description="valid neighbours fitted on each side")
+    spike_noise_mm: float | None = Field(None, gt=0, description="depth noise std; None = archive z_resolution_mm / 2")
+    spike_k_sigma: float = Field(4.0, gt=0, description="support threshold in noise standard deviations")
+    spike_floor_mm: float = Field(0.0, ge=0, description="smallest support threshold, mm")
+    spike_max_index_span: int = Field(8, ge=2, description="neighbours searched within this many columns")
+    outliers: bool = Field(False, description="statistical outlier removal on the 3-D cloud")
+    outlier_k: int = Field(16, ge=2)
+    outlier_std_ratio: float = Field(3.0, gt=0)
+    voxel_mm: float | None = Field(None, gt=0, description="voxel-grid downsampling edge, mm; None = off")
+    normals: bool = Field(False, description="estimate normals (k-NN PCA, oriented toward the scanner)")
+    normal_k: int = Field(16, ge=3)
+
+
+@dataclass
+class Cloud:
+    """A reconstructed point cloud: ``points`` (N, 3) float64 mm in ``frame``; provenance
+    ``profile``, ``index`` (in the profile), ``station`` (N,) int32 and ``theta`` (N,) rad;
+    ``normals`` (N, 3) unit or None; ``scalars`` per-point (N,) arrays (e.g. deviation)."""
+
+    points: np.ndarray
+    frame: str
+    profile: np.ndarray
+    index: np.ndarray
+    station: np.ndarray
+    theta: np.ndarray
+    normals: np.ndarray | None = None
+    scalars: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def select(self, keep: np.ndarray) -> "Cloud":
+        """The sub-cloud at ``keep`` (bool mask or indices), provenance and scalars included."""
+        return Cloud(
+            points=np.ascontiguousarray(self.points[keep]), frame=self.frame, profile=self.profile[keep],
+            index=self.index[keep], station=self.station[keep], theta=self.theta[keep],
+            normals=None if self.normals is None else np.ascontiguousarray(self.normals[keep]),
+            scalars={k: v[keep] for k, v in self.scalars.items()},
+        )
+
+    def write(self, path: str | os.PathLike[str]) -> Path:
+        """Write as .ply (binary, normals, scalars, provenance), .xyz or .csv; atomic."""
+        from cvrepair_rs.io import write_cloud
+
+        write_cloud(path, self)
+        return Path(path)
+
+
+def _stack(T: np.ndarray | None, default: np.ndarray, what: str) -> np.ndarray:
+    arr = np.asarray(default if T is None else T, dtype=np.float64)
+    if arr.shape == (4, 4):
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+        raise InputError(f"{what}: expected (K, 4, 4) or (4, 4), got shape {arr.shape}")
+    for k in range(arr.shape[0]):
+        check_transform(arr[k], f"{what}[{k}]")
+    return np.ascontiguousarray(arr)
+
+
+def reconstruct(
+    scan: Scan,
+    *,
+    frame: str = "part",
+    T_table_laser: np.ndarray | None = None,
+    T_table_stage: np.ndarray | None = None,
+    T_stage_part0: np.ndarray | None = None,
+    filters: FilterParams | None = None,
+) -> Cloud:
+    """Reconstruct ``scan`` into ``frame`` ("laser" | "table" | "stage" | "part").
+
+    ``T_table_laser`` (K, 4, 4) (one per station), ``T_table_stage`` and ``T_stage_part0``
+    (4, 4) default to the archive's nominal values (identity for ``T_table_stage``).
+    ``filters`` None means no filtering (the raw valid points); pass ``FilterParams()`` for the
+    defaults. Invalid (NaN) points are dropped; provenance is kept.
+    """
+    if frame not in FRAMES:
+        raise InputError(f"reconstruct: frame {frame!r} unknown; expected one of {FRAMES}")
+    T_tl = _stack(T_table_laser, scan.T_table_laser_nominal, "T_table_laser")
+    K = scan.T_table_laser_nominal.shape[0]
+    if T_tl.shape[0] != K:
+        raise InputError(f"T_table_laser: {T_tl.shape[0]} station pose(s) given, the archive has K = {K} stations")
+    T_ts = check_transform(np.eye(4) if T_table_stage is None else T_table_stage, "T_table_stage")
+    T_sp = check_transform(scan.T_stage_part0_nominal if T_stage_part0 is None else T_stage_part0, "T_stage_part0")
+    x, z = scan.x, scan.z
+    if x.dtype != z.dtype:
+        z = z.astype(x.dtype)
+    if filters is not None and filters.spikes:
+        keep = spike_keep_mask(scan, filters)
+        x = np.where(keep, x, np.nan).astype(x.dtype)
+        z = np.where(keep, z, np.nan).astype(z.dtype)
+    theta = np.ascontiguousarray(scan.theta, dtype=np.float64)
+    station = np.ascontiguousarray(scan.station, dtype=np.int32)
+    pts, prof, idx, st = _native.laser_to_frame(np.ascontiguousarray(x), np.ascontiguousarray(z), theta, station,
+                                                T_tl, T_ts, T_sp, frame)
+    cloud = Cloud(points=pts, frame=frame, profile=prof, index=idx, station=st, theta=theta[prof])
+    if scan.intensity is not None:
+        cloud.scalars["intensity"] = scan.intensity[prof, idx].astype(np.float32)
+    if filters is None or len(cloud) == 0:
+        return cloud
+    if filters.outliers and len(cloud) > filters.outlier_k:
+        outlier = np.asarray(_native.statistical_outliers(cloud.points, filters.outlier_k, filters.outlier_std_ratio))
+        cloud = cloud.select(~outlier)
+    if filters.voxel_mm is not None:
+        cloud = cloud.select(np.asarray(_native.voxel_downsample(cloud.points, filters.voxel_mm)))
+    if filters.normals and len(cloud) >= filters.normal_k:
+        views = _viewpoints(scan, T_tl, T_ts, T_sp, frame)
+        normals, _variation = _native.estimate_normals(cloud.points, filters.normal_k, np.ascontiguousarray(views[cloud.profile]))
+        cloud.normals = normals
+    return cloud
+
+
+def spike_keep_mask(scan: Scan, filters: FilterParams | None = None) -> np.ndarray:
+    """(M, P) bool: points the spike / mixed-pixel filter keeps (invalid points are False)."""
+    f = filters or FilterParams()
+    noise = f.spike_noise_mm if f.spike_noise_mm is not None else max(float(scan.scanner["z_resolution_mm"]) / 2.0, 1e-6)
+    x, z = scan.x, scan.z
+    if x.dtype != z.dtype:
+        z = z.astype(x.dtype)
+    keep = _native.spike_mask(np.ascontiguousarray(x), np.ascontiguousarray(z), f.spike_window, noise,
+                              f.spike_k_sigma, f.spike_floor_mm, f.spike_max_index_span)
+    return np.asarray(keep, dtype=bool).reshape(x.shape)
+
+
+def _viewpoints(scan: Scan, T_tl: np.ndarray, T_ts: np.ndarray, T_sp: np.ndarray, frame: str) -> np.ndarray:
+    """(M, 3) a point far along +z_L of each profile (toward the scanner), in ``frame``."""
+    M = scan.num_profiles
+    far = np.full((M, 1), 1000.0)
+    pts, prof, _, _ = _native.laser_to_frame(np.zeros((M, 1)), far, np.ascontiguousarray(scan.theta, dtype=np.float64),
+                                             np.ascontiguousarray(scan.station, dtype=np.int32), T_tl, T_ts, T_sp, frame)
+    out = np.empty((M, 3))
+    out[prof] = pts
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Which poses to use
+
+
+@dataclass
+class Poses:
+    """Poses for :func:`reconstruct` and where each came from (``sources``, human-readable)."""
+
+    T_table_laser: np.ndarray
+    T_table_stage: np.ndarray
+    T_stage_part0: np.ndarray
+    sources: dict[str, str]
+    warnings: list[str] = field(default_factory=list)
+
+    def kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for :func:`reconstruct`."""
+        return {"T_table_laser": self.T_table_laser, "T_table_stage": self.T_table_stage, "T_stage_part0": self.T_stage_part0}
+
+    def describe(self) -> str:
+        """One line per pose naming its source."""
+        return "\n".join(f"{k}: {v}" for k, v in self.sources.items())
+
+
+def poses_for(
+    scan: Scan,
+    calibration: dict | None,
+    mounting: str | os.PathLike[str] | np.ndarray | None = None,
+    allow_nominal: bool = False,
+) -> Poses:
+    """Resolve the poses for reconstructing ``scan`` (CONVENTIONS, "Result files").
+
+    - ``T_table_laser``: ``calibration["mounts"][scan.mount]["T_table_laser"]`` (K, 4, 4); if the
+      calibration has no entry for this mount, :class:`CalibrationError` unless
+      ``allow_nominal`` (then the archive's nominal pose, with a warning). Without a
+      calibration: nominal, with a warning.
+    - ``T_table_stage``: the calibration's, else identity (nominal).
+    - ``T_stage_part0``: ``mounting`` (a 4x4 array, a 4x4 text file or a JSON holding
+      ``T_stage_part0``); else the calibration's when ``scan.part_name`` is its
+      ``standard_part``; else the archive's nominal mounting.
+    """
+    sources: dict[str, str] = {}
+    notes: list[str] = []
+    K = scan.T_table_laser_nominal.shape[0]
+    where = f"{scan.path}" if scan.path is not None else "scan"
+    T_tl = scan.T_table_laser_nominal
+    if calibration is None:
+        sources["T_table_laser"] = "nominal (archive; no calibration given)"
+        notes.append(f"{where}: no calibration given; using the archive's nominal scanner pose for mount {scan.mount!r}")
+    else:
+        mounts = calibration.get("mounts", {}) or {}
+        entry = mounts.get(scan.mount)
+        if entry is None or "T_table_laser" not in entry:
+            msg = (f"{where}: calibration has no entry for mount {scan.mount!r} "
+                   f"(it has {sorted(mounts)}); calibrate that mount, or allow the nominal pose")
+            if not allow_nominal:
+                raise CalibrationError(msg)
+            sources["T_table_laser"] = f"nominal (archive; calibration lacks mount {scan.mount!r})"
+            notes.append(msg + "; using the archive's nominal pose")
+        else:
+            T_tl = np.asarray(entry["T_table_laser"], dtype=np.float64)
+            if T_tl.shape == (4, 4):
+                T_tl = T_tl[None]
+            if T_tl.shape != (K, 4, 4):
+                raise CalibrationError(f"calibration mounts[{scan.mount!r}].T_table_laser has shape {T_tl.shape}, "
+                                       f"expected ({K}, 4, 4) for the archive's {K} station(s)")
+            sources["T_table_laser"] = f"calibration (mount {scan.mount!r})"
+    T_ts = np.eye(4)
+    if calibration is not None and "T_table_stage" in calibration:
+        T_ts = np.asarray(calibration["T_table_stage"], dtype=np.float64)
+        sources["T_table_stage"] = "calibration"
+    else:
+        sources["T_table_stage"] = "nominal (identity)"
+    if mounting is not None:
+        if isinstance(mounting, np.ndarray):
+            T_sp = mounting
+            sources["T_stage_part0"] = "given mounting"
+        else:
+            from cvrepair_rs.io import read_transform
+
+            T_sp = read_transform(mounting, "T_stage_part0")
+            sources["T_stage_part0"] = f"mounting file {mounting}"
+    elif calibration is not None and calibration.get("standard_part") == scan.part_name and "T_stage_part0" in calibration:
+        T_sp = np.asarray(calibration["T_stage_part0"], dtype=np.float64)
+        sources["T_stage_part0"] = f"calibration (standard part {scan.part_name!r})"
+    else:
+        T_sp = scan.T_stage_part0_nominal
+        sources["T_stage_part0"] = "nominal (archive)"
+    for msg in notes:
+        warnings.warn(msg, stacklevel=2)
+    return Poses(
+        T_table_laser=_stack(T_tl, T_tl, "T_table_laser"),
+        T_table_stage=check_transform(T_ts, "T_table_stage"),
+        T_stage_part0=check_transform(T_sp, "T_stage_part0"),
+        sources=sources, warnings=notes,
+    )
