@@ -37,11 +37,11 @@ class FilterParams(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     spikes: bool = Field(True, description="remove spikes and mixed pixels along each profile")
-    spike_window: int = Field(3, ge=2, le=32, description="valid neighbours fitted on each side")
+    spike_window: int = Field(4, ge=2, le=32, description="valid neighbours fitted on each side")
     spike_noise_mm: float | None = Field(None, gt=0, description="depth noise std; None = archive z_resolution_mm / 2")
     spike_k_sigma: float = Field(4.0, gt=0, description="support threshold in noise standard deviations")
-    spike_floor_mm: float = Field(0.0, ge=0, description="smallest support threshold, mm")
-    spike_max_index_span: int = Field(8, ge=2, description="neighbours searched within this many columns")
+    spike_floor_mm: float = Field(0.05, ge=0, description="smallest support threshold, mm")
+    spike_max_index_span: int = Field(12, ge=2, description="neighbours searched within this many columns")
     outliers: bool = Field(False, description="statistical outlier removal on the 3-D cloud")
     outlier_k: int = Field(16, ge=2)
     outlier_std_ratio: float = Field(3.0, gt=0)
@@ -137,14 +137,15 @@ def reconstruct(
     if filters is None or len(cloud) == 0:
         return cloud
     if filters.outliers and len(cloud) > filters.outlier_k:
-        outlier = np.asarray(_native.statistical_outliers(cloud.points, filters.outlier_k, filters.outlier_std_ratio))
-        cloud = cloud.select(~outlier)
+        keep = np.asarray(_native.statistical_outliers(cloud.points, filters.outlier_k, filters.outlier_std_ratio))
+        cloud = cloud.select(keep)
     if filters.voxel_mm is not None:
         cloud = cloud.select(np.asarray(_native.voxel_downsample(cloud.points, filters.voxel_mm)))
     if filters.normals and len(cloud) >= filters.normal_k:
         views = _viewpoints(scan, T_tl, T_ts, T_sp, frame)
-        normals, _variation = _native.estimate_normals(cloud.points, filters.normal_k, np.ascontiguousarray(views[cloud.profile]))
+        normals, variation = _native.estimate_normals(cloud.points, np.ascontiguousarray(views[cloud.profile]), filters.normal_k)
         cloud.normals = normals
+        cloud.scalars["surface_variation"] = variation
     return cloud
 
 
@@ -155,8 +156,8 @@ def spike_keep_mask(scan: Scan, filters: FilterParams | None = None) -> np.ndarr
     x, z = scan.x, scan.z
     if x.dtype != z.dtype:
         z = z.astype(x.dtype)
-    keep = _native.spike_mask(np.ascontiguousarray(x), np.ascontiguousarray(z), f.spike_window, noise,
-                              f.spike_k_sigma, f.spike_floor_mm, f.spike_max_index_span)
+    keep = _native.spike_filter(np.ascontiguousarray(x), np.ascontiguousarray(z), noise, f.spike_k_sigma,
+                                f.spike_floor_mm, f.spike_window, f.spike_max_index_span)
     return np.asarray(keep, dtype=bool).reshape(x.shape)
 
 

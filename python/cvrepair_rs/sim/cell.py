@@ -34,6 +34,7 @@ MOUNTING_VARIATION: dict[str, tuple[float, float, float, float]] = {
     "pipe": (0.7, 100.0, 1.4, 60.0),
     "dent_part": (1.2, 200.0, 0.8, -90.0),
     "marker_part": (0.9, -60.0, 1.1, 150.0),
+    "stepped_shaft": (1.1, 45.0, 0.9, 30.0),
 }
 
 # Rotation of the laser frame in the table frame for each mount (columns x_L, y_L, z_L).
@@ -162,7 +163,7 @@ class Cell:
         if not np.isfinite(prof.z).any():
             raise SimulationError(f"scan of {part.name} on mount {mount!r}: no point returned (part outside the field of view?)")
         truth = self.truth(part.name, mount, T_sp0)
-        truth.update({"spike_mask": prof.spike_mask, "false_feature_mask": prof.false_feature_mask,
+        truth.update({"spike_mask": prof.spike_mask, "false_feature_mask": prof.false_feature_mask, "edge_mask": prof.edge_mask, "support_mask": prof.support_mask,
                       "theta_true": angle})
         sc = self.scanner
         return Scan(

@@ -207,7 +207,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # A current industrial head (Keyence LJ-X / Gocator 2500-class): 2560 points, 4 kHz.
     "industrial": {
         "scanner": {"model": "industrial line scanner (2560 px, 4 kHz)", "points_per_profile": 2560,
-                    "x_pitch_mm": 0.05, "z_resolution_mm": 0.005, "z_noise_mm": 0.004, "z_quantum_mm": 0.0005,
+                    "x_pitch_mm": 0.05, "z_resolution_mm": 0.01, "z_noise_mm": 0.004, "z_quantum_mm": 0.0005,
                     "line_rate_hz": 4000.0, "step_threshold_mm": 0.1, "false_feature_height_mm": 0.03,
                     "speckle_height_mm": (0.3, 2.0)},
         "stage": {"nominal_speed_rad_s": 12.566370614359172},

@@ -248,9 +248,29 @@ def marker_part(cfg: PartsConfig) -> Part:
     return Part("marker_part", mesh, mesh, "marker_part.stl", R, L, lateral_faces=None, markers=markers)
 
 
+#: Stepped shaft: (x_start mm, radial step mm) of each axial section, up to the length.
+STEPS: tuple[tuple[float, float], ...] = ((0.0, 0.0), (20.0, -2.0), (35.0, 0.0), (50.0, -3.0), (62.0, 0.0), (75.0, 1.5))
+
+
+def stepped_shaft(cfg: PartsConfig) -> Part:
+    """A shaft with two grooves (2 and 3 mm deep) and a 1.5 mm shoulder: sharp radial steps in
+    every longitudinal profile, where the scanner produces mixed pixels (filter tests). The
+    step walls are radial planes (0.002 mm wide on the mesh)."""
+    R, L = cfg.radius_mm, cfg.length_mm
+    starts = np.array([a for a, _ in STEPS] + [L])
+    heights = np.array([h for _, h in STEPS])
+    xs = np.unique(np.concatenate([np.linspace(0.0, L, int(L / 2) + 1)] + [[a - 1e-3, a + 1e-3] for a in starts[1:-1]]))
+    thetas = np.arange(int(np.ceil(2 * np.pi * R / 0.5))) * (2 * np.pi / int(np.ceil(2 * np.pi * R / 0.5)))
+    section = np.clip(np.searchsorted(starts, xs, side="right") - 1, 0, len(heights) - 1)
+    dr = np.broadcast_to(heights[section][None, :], (len(thetas), len(xs)))
+    mesh, _ = turned_mesh(R, thetas, xs, np.ascontiguousarray(dr))
+    return Part("stepped_shaft", mesh, mesh, "stepped_shaft.stl", R, L)
+
+
 PART_BUILDERS: dict[str, Callable[[PartsConfig], Part]] = {
     "standard_cylinder": standard_cylinder,
     "pipe": clay_lump_pipe,
     "dent_part": dent_part,
     "marker_part": marker_part,
+    "stepped_shaft": stepped_shaft,
 }

@@ -42,6 +42,8 @@ class ProfileData:
     z: np.ndarray
     spike_mask: np.ndarray
     false_feature_mask: np.ndarray
+    edge_mask: np.ndarray
+    support_mask: np.ndarray
     intensity: np.ndarray | None
 
 
@@ -143,6 +145,7 @@ def scan_profiles(
     z[~valid] = np.nan
     spike = np.zeros((M, P), dtype=np.uint8)
     false_feat = np.zeros((M, P), dtype=np.uint8)
+    touched = np.zeros((M, P), dtype=bool)  # already given an artefact
 
     def along_ray(i_cols: np.ndarray, z_new: np.ndarray) -> np.ndarray:
         return xi[i_cols] * (cfg.standoff_mm - z_new) / cfg.standoff_mm
@@ -159,32 +162,77 @@ def scan_profiles(
     step = pair & (mis > cfg.step_threshold_mm)
     cos_turn = np.einsum("mpi,mpi->mp", n_L[:, :-1], n_L[:, 1:])
     acute = pair & ~step & (cos_turn < np.cos(np.radians(cfg.false_feature_angle_deg)))
+    # Smooth runs: consecutive valid columns with no step between. A point in a run of >= 3 has
+    # at least two same-surface neighbours on one side (a line-support filter can verify it);
+    # a run's end at a step is a true edge point, which a spike filter must keep.
+    brk = ~pair | step
+    run = np.concatenate([np.zeros((M, 1), dtype=np.int64), np.cumsum(brk, axis=1)], axis=1) + np.arange(M)[:, None] * P
+    length = np.bincount(run[valid], minlength=M * P)
+    support = valid & (length[run] >= 3)
+    at_step = np.zeros((M, P), dtype=bool)
+    at_step[:, 1:] |= step
+    at_step[:, :-1] |= step
+    edge = (support & at_step).astype(np.uint8)
+    label_min = max(5.0 * cfg.z_noise_mm, 0.1)
+
+    def off_surface(mm: np.ndarray, cols: np.ndarray, xn: np.ndarray, zn: np.ndarray) -> np.ndarray:
+        """True where the point (xn, zn) lies more than ``label_min`` from the true profile:
+        the exact surface section traced by 33 sub-rays across columns cols-1..cols+1, so a
+        modified point that still lies on the real surface (e.g. on a wall) is not called a
+        spike (no filter could, or should, remove it)."""
+        if mm.size == 0:
+            return np.zeros(0, dtype=bool)
+        S = 33
+        u = np.linspace(-1.0, 1.0, S)
+        xr = xi[cols][:, None] + u[None, :] * cfg.x_pitch_mm  # (n, S) reference-plane x
+        dl = np.stack([xr, np.zeros_like(xr), np.full_like(xr, -cfg.standoff_mm)], -1)
+        dl /= np.linalg.norm(dl, axis=-1, keepdims=True)
+        dp = np.einsum("nij,nsj->nsi", R[mm], dl).reshape(-1, 3)
+        op = np.repeat(origin[mm], S, axis=0)
+        t2, _, _ = _native.cast_rays(mesh, np.ascontiguousarray(op), np.ascontiguousarray(dp), max_toi)
+        hl = e_L[None, None, :] + np.where(np.isfinite(t2), t2, np.nan).reshape(-1, S)[..., None] * dl  # (n, S, 3) in L
+        a, b = hl[:, :-1, [0, 2]], hl[:, 1:, [0, 2]]
+        q = np.stack([xn, zn], -1)[:, None, :]
+        ab = b - a
+        den = np.einsum("nsk,nsk->ns", ab, ab)
+        tt = np.clip(np.einsum("nsk,nsk->ns", q - a, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        dist = np.linalg.norm(a + tt[..., None] * ab - q, axis=-1)
+        dist = np.where(np.isfinite(dist), dist, np.inf)
+        return dist.min(axis=1) > label_min
+
     if cfg.mixed_pixel_prob > 0:
         mm, pp = np.nonzero(step & (rng.random(step.shape) < cfg.mixed_pixel_prob))
         which = pp + (rng.random(pp.size) < 0.5)
         u = rng.uniform(0.2, 0.8, pp.size)
-        free = spike[mm, which] == 0
+        free = np.ones(pp.size, dtype=bool)
+        _, first = np.unique(mm * P + which, return_index=True)  # one mixed pixel per point
+        free[:] = False
+        free[first] = True
         mm, pp, which, u = mm[free], pp[free], which[free], u[free]
         z_mix = z[mm, pp] + u * (z[mm, pp + 1] - z[mm, pp])
+        x_mix = along_ray(which, z_mix)
         z[mm, which] = z_mix
-        x[mm, which] = along_ray(which, z_mix)
-        spike[mm, which] = 1
+        x[mm, which] = x_mix
+        spike[mm, which] = off_surface(mm, which, x_mix, z_mix)
+        touched[mm, which] = True
     if cfg.false_feature_height_mm > 0:
         mm, pp = np.nonzero(acute)
         for k in (0, 1):
-            sel = spike[mm, pp + k] == 0
+            sel = ~touched[mm, pp + k]
             m2, p2 = mm[sel], pp[sel] + k
             bump = cfg.false_feature_height_mm * rng.uniform(0.5, 1.0, m2.size)
             z[m2, p2] += bump
             x[m2, p2] = along_ray(p2, z[m2, p2])
             false_feat[m2, p2] = 1
+            touched[m2, p2] = True
     if cfg.speckle_prob > 0:
-        mm, pp = np.nonzero(valid & (spike == 0) & (rng.random((M, P)) < cfg.speckle_prob))
+        mm, pp = np.nonzero(valid & ~touched & (rng.random((M, P)) < cfg.speckle_prob))
         lo, hi = cfg.speckle_height_mm
         off = rng.uniform(lo, hi, mm.size) * np.where(rng.random(mm.size) < 0.5, -1.0, 1.0)
         z[mm, pp] += off
         x[mm, pp] = along_ray(pp, z[mm, pp])
-        spike[mm, pp] = 1
+        spike[mm, pp] = off_surface(mm, pp, x[mm, pp], z[mm, pp])
+        touched[mm, pp] = True
     if cfg.z_noise_mm > 0:
         z = z + rng.normal(0.0, cfg.z_noise_mm, z.shape)
     if cfg.x_noise_mm > 0:
@@ -196,10 +244,14 @@ def scan_profiles(
     z[out] = np.nan
     spike[out] = 0
     false_feat[out] = 0
+    # a point moved by an artefact but still on the real surface (e.g. a mixed pixel next to a
+    # wall) is neither a spike nor a verifiable surface point: it is in no mask
+    support &= ~touched & ~out
+    edge[~support] = 0
     intensity = None
     if cfg.intensity:
         level = 3500.0 * np.clip(cos_inc, 0, 1) * np.clip(cos_view, 0, 1) + 200.0
         if cfg.z_noise_mm > 0:
             level = level * rng.uniform(0.9, 1.1, level.shape)
         intensity = np.where(np.isfinite(z), np.clip(level, 0, 65535), 0).astype(np.uint16)
-    return ProfileData(x=x, z=z, spike_mask=spike, false_feature_mask=false_feat, intensity=intensity)
+    return ProfileData(x=x, z=z, spike_mask=spike, false_feature_mask=false_feat, edge_mask=edge, support_mask=support.astype(np.uint8), intensity=intensity)
