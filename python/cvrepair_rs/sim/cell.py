@@ -9,6 +9,7 @@ T_stage_part0`` at encoder reading theta, so a profile's laser-to-part transform
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from typing import Any
 
@@ -21,7 +22,7 @@ from cvrepair_rs.frames import Rx, axis_angle, inv, translation
 from cvrepair_rs.io import native_mesh
 from cvrepair_rs.sim import parts as parts_mod
 from cvrepair_rs.sim.config import MountError, MountingConfig, SimConfig
-from cvrepair_rs.sim.scanner import scan_profiles
+from cvrepair_rs.sim.scanner import ProfileData, scan_profiles
 from cvrepair_rs.sim.stage import eccentricity_at, misalignment_figures, part_mounting, stage_angles, table_stage
 
 CROSS_SECTION = "cross-section slide"
@@ -159,7 +160,13 @@ class Cell:
         T_table_part = np.einsum("ij,mjk,kl->mil", self.T_table_stage, np.stack([Rx(a) for a in angle]), T_sp0)
         T_part_table = np.stack([inv(T) for T in T_table_part])
         T_part_laser = np.einsum("mij,mjk->mik", T_part_table, true[station])
-        prof = scan_profiles(part, self._native(part), T_part_laser, self.scanner, rng)
+        # chunks of profiles bound the memory (~0.5 M rays at a time); fixed chunking keeps the
+        # random streams, hence the bytes, reproducible
+        chunk = max(1, 500_000 // self.scanner.points_per_profile)
+        pieces = [scan_profiles(part, self._native(part), T_part_laser[a:a + chunk], self.scanner, rng)
+                  for a in range(0, M, chunk)]
+        prof = ProfileData(*(None if getattr(pieces[0], f.name) is None else np.concatenate([getattr(p, f.name) for p in pieces])
+                             for f in dataclasses.fields(ProfileData)))
         if not np.isfinite(prof.z).any():
             raise SimulationError(f"scan of {part.name} on mount {mount!r}: no point returned (part outside the field of view?)")
         truth = self.truth(part.name, mount, T_sp0)
