@@ -14,6 +14,11 @@ use pyo3::prelude::*;
 use crate::errors::{run_detached, InputError};
 use crate::mesh::PyMesh;
 
+/// A new 1-D numpy array handed to Python.
+type Arr1<'py, T> = Bound<'py, PyArray1<T>>;
+/// A new 2-D numpy array handed to Python.
+type Arr2<'py, T> = Bound<'py, PyArray2<T>>;
+
 // ---------------------------------------------------------------------------------------------
 // input / output helpers
 
@@ -85,13 +90,13 @@ impl<'py> Points3<'py> {
 }
 
 /// Move a row-major vector into a new (rows, cols) numpy array.
-fn matrix<'py, T: Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Bound<'py, PyArray2<T>>> {
+fn matrix<'py, T: Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Arr2<'py, T>> {
     Array2::from_shape_vec((rows, cols), v)
         .map(|a| a.into_pyarray(py))
         .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
 }
 
-fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Arr2<'py, f64>> {
     let n = v.len();
     matrix(py, v.into_flattened(), n, 3)
 }
@@ -133,7 +138,7 @@ impl PyKdTree {
         py: Python<'py>,
         queries: &Bound<'py, PyAny>,
         k: usize,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
+    ) -> PyResult<(Arr2<'py, f64>, Arr2<'py, i64>)> {
         let q = Points3::new(queries, "KdTree.query queries")?;
         let rows = q.rows();
         let (idx, dist) = run_detached(py, "KdTree.query", || self.inner.knn_batch(&rows, k))?;
@@ -146,7 +151,7 @@ impl PyKdTree {
         &self,
         py: Python<'py>,
         queries: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>)> {
+    ) -> PyResult<(Arr1<'py, f64>, Arr1<'py, i64>)> {
         let q = Points3::new(queries, "KdTree.nearest queries")?;
         let rows = q.rows();
         let (idx, dist) = run_detached(py, "KdTree.nearest", || self.inner.nearest_batch(&rows))?;
@@ -161,7 +166,7 @@ impl PyKdTree {
         py: Python<'py>,
         queries: &Bound<'py, PyAny>,
         radius: f64,
-    ) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>)> {
+    ) -> PyResult<(Arr1<'py, i64>, Arr1<'py, i64>, Arr1<'py, f64>)> {
         let q = Points3::new(queries, "KdTree.query_radius queries")?;
         let rows = q.rows();
         let (off, idx, dist) =
@@ -193,7 +198,7 @@ fn cast_rays<'py>(
     origins: &Bound<'py, PyAny>,
     directions: &Bound<'py, PyAny>,
     max_toi: f64,
-) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray2<f64>>)> {
+) -> PyResult<(Arr1<'py, f64>, Arr1<'py, i64>, Arr2<'py, f64>)> {
     let o = Points3::new(origins, "cast_rays origins")?;
     let d = Points3::new(directions, "cast_rays directions")?;
     let (o, d) = (o.rows(), d.rows());
@@ -213,7 +218,7 @@ fn segments_occluded<'py>(
     starts: &Bound<'py, PyAny>,
     ends: &Bound<'py, PyAny>,
     eps_mm: f64,
-) -> PyResult<Bound<'py, PyArray1<bool>>> {
+) -> PyResult<Arr1<'py, bool>> {
     let s = Points3::new(starts, "segments_occluded starts")?;
     let e = Points3::new(ends, "segments_occluded ends")?;
     let (s, e) = (s.rows(), e.rows());
@@ -287,6 +292,9 @@ fn vector_i32(obj: &Bound<'_, PyAny>, n: usize, what: &str) -> PyResult<Vec<i32>
     Ok(values)
 }
 
+/// Reconstructed points with provenance: (points, profile, index, station).
+type Provenanced<'py> = (Arr2<'py, f64>, Arr1<'py, i32>, Arr1<'py, i32>, Arr1<'py, i32>);
+
 /// Profile grids x, z as float32 or float64 (M, P) arrays (both the same dtype).
 enum Grid<'py> {
     F32(PyReadonlyArrayDyn<'py, f32>, PyReadonlyArrayDyn<'py, f32>),
@@ -326,11 +334,12 @@ impl<'py> Grid<'py> {
 /// `x`, `z`: (M, P) float32/float64 laser coordinates, mm, NaN = invalid (dropped); `theta`:
 /// (M,) float64 stage angle, rad; `station`: (M,) int32 index into `T_table_laser` (K, 4, 4).
 /// Returns `(points (N, 3) float64 mm, profile (N,) int32, index (N,) int32, station (N,)
-/// int32)` in profile order. Parallel, GIL released.
+/// int32)` in profile order. `keep` ((M, P) bool, optional, e.g. from `spike_filter`) drops
+/// the points where it is False. Parallel, GIL released.
 #[pyfunction]
 #[allow(non_snake_case)]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (x, z, theta, station, T_table_laser, T_table_stage, T_stage_part0, frame = "part"))]
+#[pyo3(signature = (x, z, theta, station, T_table_laser, T_table_stage, T_stage_part0, frame = "part", keep = None))]
 fn laser_to_frame<'py>(
     py: Python<'py>,
     x: &Bound<'py, PyAny>,
@@ -341,13 +350,25 @@ fn laser_to_frame<'py>(
     T_table_stage: &Bound<'py, PyAny>,
     T_stage_part0: &Bound<'py, PyAny>,
     frame: &str,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>, Bound<'py, PyArray1<i32>>)> {
+    keep: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Provenanced<'py>> {
     let frame: cvrepair::frames::Frame = frame.parse().map_err(crate::errors::to_py)?;
     let grid = Grid::new(x, z)?;
     let (m, p) = grid.shape();
     let theta = vector_f64(theta, m, "theta")?;
     let theta = data(&theta);
     let station = vector_i32(station, m, "station")?;
+    let keep = keep
+        .map(|k| {
+            let expect = format!("an ({m}, {p}) bool keep mask like the one spike_filter returns");
+            let a = array::<bool>(k, 2, "keep", &expect)?;
+            if a.shape() != [m, p] {
+                return Err(InputError::new_err(format!("keep: expected {expect}, got shape {:?}", a.shape())));
+            }
+            Ok(a)
+        })
+        .transpose()?;
+    let keep = keep.as_ref().map(|k| data(k));
     let chain = cvrepair::frames::FrameChain::new(
         transforms4(T_table_laser, "T_table_laser")?,
         transform4(T_table_stage, "T_table_stage")?,
@@ -358,14 +379,20 @@ fn laser_to_frame<'py>(
         Grid::F32(xa, za) => {
             let (xs, zs) = (data(xa), data(za));
             run_detached(py, "laser_to_frame", || {
-                let g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                let mut g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                if let Some(k) = &keep {
+                    g = g.with_keep(k)?;
+                }
                 cvrepair::frames::laser_to_frame(&g, &chain, frame)
             })?
         }
         Grid::F64(xa, za) => {
             let (xs, zs) = (data(xa), data(za));
             run_detached(py, "laser_to_frame", || {
-                let g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                let mut g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
+                if let Some(k) = &keep {
+                    g = g.with_keep(k)?;
+                }
                 cvrepair::frames::laser_to_frame(&g, &chain, frame)
             })?
         }
@@ -386,7 +413,7 @@ fn transform_points<'py>(
     py: Python<'py>,
     T_a_b: &Bound<'py, PyAny>,
     points: &Bound<'py, PyAny>,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
+) -> PyResult<Arr2<'py, f64>> {
     let expect = "a (4, 4) float64 homogeneous transform";
     let arr = array::<f64>(T_a_b, 2, "T_a_b", expect)?;
     if arr.shape() != [4, 4] {
@@ -411,6 +438,7 @@ fn transform_points<'py>(
 /// `max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm)` of it. `noise_mm` is the depth
 /// noise sigma (include quantization). Returns keep (M, P) bool. Parallel, GIL released.
 #[pyfunction]
+#[allow(clippy::too_many_arguments)]
 #[pyo3(signature = (x, z, noise_mm, k_sigma = 4.0, floor_mm = 0.05, window = 4, max_index_span = 12))]
 fn spike_filter<'py>(
     py: Python<'py>,
@@ -421,7 +449,7 @@ fn spike_filter<'py>(
     floor_mm: f64,
     window: usize,
     max_index_span: usize,
-) -> PyResult<Bound<'py, PyArray2<bool>>> {
+) -> PyResult<Arr2<'py, bool>> {
     let params = cvrepair::filters::SpikeParams { window, noise_mm, k_sigma, floor_mm, max_index_span };
     let grid = Grid::new(x, z)?;
     let (m, p) = grid.shape();
@@ -447,7 +475,7 @@ fn statistical_outliers<'py>(
     points: &Bound<'py, PyAny>,
     k: usize,
     std_ratio: f64,
-) -> PyResult<Bound<'py, PyArray1<bool>>> {
+) -> PyResult<Arr1<'py, bool>> {
     let pts = Points3::new(points, "statistical_outliers points")?;
     let rows = pts.rows();
     let keep = run_detached(py, "statistical_outliers", || cvrepair::filters::statistical_outliers(&rows, k, std_ratio))?;
@@ -457,7 +485,7 @@ fn statistical_outliers<'py>(
 /// Indices (increasing, int64) of one point per occupied voxel of edge `voxel_mm` (voxels
 /// aligned to the frame's origin; the point nearest the voxel's centroid represents it).
 #[pyfunction]
-fn voxel_downsample<'py>(py: Python<'py>, points: &Bound<'py, PyAny>, voxel_mm: f64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+fn voxel_downsample<'py>(py: Python<'py>, points: &Bound<'py, PyAny>, voxel_mm: f64) -> PyResult<Arr1<'py, i64>> {
     let pts = Points3::new(points, "voxel_downsample points")?;
     let rows = pts.rows();
     let idx = run_detached(py, "voxel_downsample", || cvrepair::filters::voxel_downsample(&rows, voxel_mm))?;
@@ -474,7 +502,7 @@ fn estimate_normals<'py>(
     points: &Bound<'py, PyAny>,
     viewpoints: &Bound<'py, PyAny>,
     k: usize,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+) -> PyResult<(Arr2<'py, f64>, Arr1<'py, f64>)> {
     let pts = Points3::new(points, "estimate_normals points")?;
     let rows = pts.rows();
     let expect = "a (3,) float64 viewpoint or an (N, 3) float64 array of viewpoints in mm";
