@@ -123,14 +123,11 @@ def reconstruct(
     x, z = scan.x, scan.z
     if x.dtype != z.dtype:
         z = z.astype(x.dtype)
-    if filters is not None and filters.spikes:
-        keep = spike_keep_mask(scan, filters)
-        x = np.where(keep, x, np.nan).astype(x.dtype)
-        z = np.where(keep, z, np.nan).astype(z.dtype)
+    keep = spike_keep_mask(scan, filters) if filters is not None and filters.spikes else None
     theta = np.ascontiguousarray(scan.theta, dtype=np.float64)
     station = np.ascontiguousarray(scan.station, dtype=np.int32)
     pts, prof, idx, st = _native.laser_to_frame(np.ascontiguousarray(x), np.ascontiguousarray(z), theta, station,
-                                                T_tl, T_ts, T_sp, frame)
+                                                T_tl, T_ts, T_sp, frame, keep)
     cloud = Cloud(points=pts, frame=frame, profile=prof, index=idx, station=st, theta=theta[prof])
     if scan.intensity is not None:
         cloud.scalars["intensity"] = scan.intensity[prof, idx].astype(np.float32)
