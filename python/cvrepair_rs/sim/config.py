@@ -51,6 +51,7 @@ class ScannerConfig(_Model):
     speckle_height_mm: tuple[float, float] = Field((1.0, 5.0), description="range of isolated spike offsets, mm")
     false_feature_angle_deg: float = Field(35.0, gt=0, le=180, description="normal turn between neighbours that makes a false feature")
     false_feature_height_mm: float = Field(0.15, ge=0, description="height of the small false bump at acute geometry, mm")
+    false_feature_step_prob: float = Field(0.3, ge=0, le=1, description="probability of a false bump at the foot of a step")
     intensity: bool = Field(True, description="write a synthetic intensity (uint16)")
 
     @model_validator(mode="after")

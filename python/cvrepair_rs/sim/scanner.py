@@ -17,7 +17,8 @@ Artefacts, each from its physical cause:
   two points reports a depth between the two levels; marked in the spike mask;
 - isolated spikes (multipath, speckle) with ``speckle_prob``; marked in the spike mask;
 - small false features where the surface normal turns by more than ``false_feature_angle_deg``
-  between neighbours without a step: a bump of ``false_feature_height_mm`` toward the scanner;
+  between neighbours without a step, and (with ``false_feature_step_prob``) at the foot of a
+  step: a bump of ``false_feature_height_mm`` toward the scanner;
 - Gaussian z (and x) noise, then z quantization to ``z_quantum_mm``.
 With ``SimConfig.ideal`` the random ones are off and hits on analytic surfaces are exact.
 """
@@ -216,15 +217,25 @@ def scan_profiles(
         spike[mm, which] = off_surface(mm, which, x_mix, z_mix)
         touched[mm, which] = True
     if cfg.false_feature_height_mm > 0:
+        # acute turns: both points; steps: the lower point (the concave corner at the foot of a
+        # wall, where the camera also sees light scattered off the wall), with a probability
         mm, pp = np.nonzero(acute)
-        for k in (0, 1):
-            sel = ~touched[mm, pp + k]
-            m2, p2 = mm[sel], pp[sel] + k
-            bump = cfg.false_feature_height_mm * rng.uniform(0.5, 1.0, m2.size)
-            z[m2, p2] += bump
-            x[m2, p2] = along_ray(p2, z[m2, p2])
-            false_feat[m2, p2] = 1
-            touched[m2, p2] = True
+        cand_m = [mm, mm]
+        cand_p = [pp, pp + 1]
+        sm, sp = np.nonzero(step & (rng.random(step.shape) < cfg.false_feature_step_prob))
+        lower = np.where(z[sm, sp] <= z[sm, sp + 1], sp, sp + 1)
+        cand_m.append(sm)
+        cand_p.append(lower)
+        m2, p2 = np.concatenate(cand_m), np.concatenate(cand_p)
+        _, first = np.unique(m2 * P + p2, return_index=True)
+        m2, p2 = m2[first], p2[first]
+        sel = ~touched[m2, p2]
+        m2, p2 = m2[sel], p2[sel]
+        bump = cfg.false_feature_height_mm * rng.uniform(0.5, 1.0, m2.size)
+        z[m2, p2] += bump
+        x[m2, p2] = along_ray(p2, z[m2, p2])
+        false_feat[m2, p2] = 1
+        touched[m2, p2] = True
     if cfg.speckle_prob > 0:
         mm, pp = np.nonzero(valid & ~touched & (rng.random((M, P)) < cfg.speckle_prob))
         lo, hi = cfg.speckle_height_mm
