@@ -214,6 +214,11 @@ def test_config_errors() -> None:
     with pytest.raises(ConfigError, match="unknown scene"):
         simulate("nothing", "/tmp/never")
     assert set(SCENES) == {"calibration", "clay_lump", "dent", "markers", "paper"}
+    # a preset named in a config file gives the same cell as the factory; fields override it
+    assert SimConfig(preset="industrial") == SimConfig.preset_config("industrial")
+    tuned = SimConfig.model_validate({"preset": "industrial", "scanner": {"z_noise_mm": 0.002}})
+    assert tuned.scanner.z_noise_mm == 0.002 and tuned.scanner.points_per_profile == 2560
+    assert SimConfig() == SimConfig.preset_config("paper")
 
 
 def test_cli_simulate_and_reconstruct(tmp_path: Path) -> None:

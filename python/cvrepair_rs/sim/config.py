@@ -31,7 +31,7 @@ class ScannerConfig(_Model):
     |z_L| <= ``measuring_range_mm`` / 2.
     """
 
-    model: str = "simulated line scanner"
+    model: str = "paper-like line scanner (0.2 mm z, 1.0 mm x)"
     points_per_profile: int = Field(128, ge=2, le=8192, description="P, rays per profile")
     x_pitch_mm: float = Field(1.0, gt=0, description="point spacing along the line at z_L = 0, mm")
     standoff_mm: float = Field(200.0, gt=0, description="emitter height above the reference plane z_L = 0, mm")
@@ -138,7 +138,7 @@ class RobotConfig(_Model):
 class SimConfig(_Model):
     """Everything the simulated cell needs; see docs/simulator.md."""
 
-    preset: Literal["paper", "industrial", "custom"] = "paper"
+    preset: Literal["paper", "industrial", "custom"] = Field("paper", description="scanner preset; 'custom' uses the fields as given")
     ideal: bool = Field(False, description="no noise, quantization, dropouts, spikes, jitter (exact scans)")
     quick: bool = Field(False, description="coarser scans for fast tests (industrial: P/4, <= 400 profiles per revolution)")
     revolutions: float = Field(1.0, gt=0, le=10)
@@ -150,13 +150,32 @@ class SimConfig(_Model):
     parts: PartsConfig = PartsConfig()
     robot: RobotConfig = RobotConfig()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        """``preset`` fills the scanner and stage fields the input does not set, so
+        ``SimConfig(preset="industrial")`` (e.g. from a TOML file) is the industrial cell."""
+        if not isinstance(data, dict):
+            return data
+        name = data.get("preset", "paper")
+        if name not in PRESETS:
+            return data
+        data = dict(data)
+        for section in ("scanner", "stage"):
+            given = data.get(section) or {}
+            if isinstance(given, BaseModel):
+                given = given.model_dump(exclude_unset=True)
+            merged = dict(PRESETS[name].get(section, {}))
+            merged.update(given)
+            data[section] = merged
+        return data
+
     @classmethod
     def preset_config(cls, name: str = "paper", **overrides: Any) -> "SimConfig":
         """The named preset (``paper`` or ``industrial``) with ``__``-nested keyword overrides."""
         if name not in PRESETS:
             raise ConfigError(f"sim preset {name!r} unknown; expected one of {sorted(PRESETS)}")
-        data: dict[str, Any] = {"preset": name, "scanner": dict(PRESETS[name]["scanner"]),
-                                "stage": dict(PRESETS[name].get("stage", {}))}
+        data: dict[str, Any] = {"preset": name}
         for key, value in overrides.items():
             parts = key.split("__")
             node = data
