@@ -226,7 +226,11 @@ def _read_open(f: h5py.File, p: Path, fail, load_truth: bool) -> Scan:
         truth = {}
         g = f["truth"]
         for key, val in g.attrs.items():
-            truth[key] = _text(val) if isinstance(val, (str, bytes)) else np.asarray(val).item() if np.asarray(val).shape == () else np.asarray(val)
+            if isinstance(val, (str, bytes)):
+                truth[key] = _text(val)
+            else:
+                arr = np.asarray(val)
+                truth[key] = arr.item() if arr.shape == () else arr
         for key, ds in g.items():
             if isinstance(ds, h5py.Dataset):
                 truth[key] = ds[()]
