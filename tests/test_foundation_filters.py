@@ -10,7 +10,6 @@ return on a wall, a mixed pixel still on the surface) may go either way.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from cvrepair_rs.archive import read_scan
 from cvrepair_rs.reconstruct import FilterParams, reconstruct, spike_keep_mask

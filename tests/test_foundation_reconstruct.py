@@ -4,7 +4,6 @@ pose resolution from calibration.json, provenance."""
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ import pytest
 from cvrepair_rs.archive import read_scan
 from cvrepair_rs.errors import CalibrationError, InputError
 from cvrepair_rs.frames import Rx, inv
-from cvrepair_rs.reconstruct import Cloud, poses_for, reconstruct
+from cvrepair_rs.reconstruct import poses_for, reconstruct
 from cvrepair_rs.sim import CROSS_SECTION, LONGITUDINAL, Cell, SimConfig
 
 

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from cvrepair_rs.archive import read_scan
 from cvrepair_rs.cli import app
 from cvrepair_rs.errors import ConfigError, SimulationError
-from cvrepair_rs.frames import Rx, inv
+from cvrepair_rs.frames import Rx
 from cvrepair_rs.reconstruct import reconstruct
 from cvrepair_rs.sim import CROSS_SECTION, LONGITUDINAL, SCENES, Cell, SimConfig, simulate
 from cvrepair_rs.sim.parts import PART_BUILDERS
