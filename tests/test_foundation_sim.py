@@ -238,3 +238,31 @@ def test_cli_simulate_and_reconstruct(tmp_path: Path) -> None:
     (tmp_path / "bad.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
     res = runner.invoke(app, ["reconstruct", str(tmp_path / "bad.h5"), "--out", str(tmp_path / "c2.ply")])
     assert res.exit_code == 2 and "ArchiveError" in res.output and "bad.h5" in res.output
+
+
+def test_stage_encoder_and_jitter(simulated) -> None:
+    scan = read_scan(simulated("calibration") / "calib_longitudinal.h5", load_truth=True)
+    res = 2 * np.pi / 2**17
+    q = scan.theta / res
+    np.testing.assert_allclose(q, np.round(q), atol=1e-6)  # readings are encoder counts
+    err = scan.theta - scan.truth["theta_true"]
+    assert np.abs(err).max() <= res / 2 + 1e-12
+    step = np.diff(scan.truth["theta_true"])
+    nominal = scan.stage["nominal_speed_rad_s"] / scan.scanner["line_rate_hz"]
+    assert 1e-4 < np.std(step / nominal) < 1e-2  # speed fluctuates by ~0.3 %
+    assert abs(np.mean(step / nominal) - 1.002) < 5e-4  # true speed 0.2 % above nominal
+
+
+def test_encoder_offset_is_folded_into_the_mounting() -> None:
+    base = SimConfig.preset_config("paper", ideal=True)
+    shifted = SimConfig.preset_config("paper", ideal=True, stage__encoder_offset_rad=0.3)
+    a, b = Cell(base), Cell(shifted)
+    sa = a.scan_part(a.part("standard_cylinder"), LONGITUDINAL)
+    sb = b.scan_part(b.part("standard_cylinder"), LONGITUDINAL)
+    np.testing.assert_allclose(sb.theta - sa.theta, 0.3, atol=1e-12)
+    np.testing.assert_allclose(sb.z, sa.z, atol=1e-9, equal_nan=True)  # same physical scan
+    tr = sb.truth
+    cloud = reconstruct(sb, T_table_laser=tr["T_table_laser"], T_table_stage=tr["T_table_stage"], T_stage_part0=tr["T_stage_part0"])
+    side = (cloud.points[:, 0] > 1e-3) & (cloud.points[:, 0] < 100 - 1e-3)
+    assert np.abs(np.hypot(cloud.points[side, 1], cloud.points[side, 2]) - 25.0).max() < 1e-6
+    assert tr["encoder_offset_rad"] == 0.3
