@@ -31,7 +31,7 @@ class ScannerConfig(_Model):
     |z_L| <= ``measuring_range_mm`` / 2.
     """
 
-    model: str = "simulated line scanner"
+    model: str = "paper-like line scanner (0.2 mm z, 1.0 mm x)"
     points_per_profile: int = Field(128, ge=2, le=8192, description="P, rays per profile")
     x_pitch_mm: float = Field(1.0, gt=0, description="point spacing along the line at z_L = 0, mm")
     standoff_mm: float = Field(200.0, gt=0, description="emitter height above the reference plane z_L = 0, mm")
@@ -51,6 +51,7 @@ class ScannerConfig(_Model):
     speckle_height_mm: tuple[float, float] = Field((1.0, 5.0), description="range of isolated spike offsets, mm")
     false_feature_angle_deg: float = Field(35.0, gt=0, le=180, description="normal turn between neighbours that makes a false feature")
     false_feature_height_mm: float = Field(0.15, ge=0, description="height of the small false bump at acute geometry, mm")
+    false_feature_step_prob: float = Field(0.3, ge=0, le=1, description="probability of a false bump at the foot of a step")
     intensity: bool = Field(True, description="write a synthetic intensity (uint16)")
 
     @model_validator(mode="after")
@@ -137,7 +138,7 @@ class RobotConfig(_Model):
 class SimConfig(_Model):
     """Everything the simulated cell needs; see docs/simulator.md."""
 
-    preset: Literal["paper", "industrial", "custom"] = "paper"
+    preset: Literal["paper", "industrial", "custom"] = Field("paper", description="scanner preset; 'custom' uses the fields as given")
     ideal: bool = Field(False, description="no noise, quantization, dropouts, spikes, jitter (exact scans)")
     quick: bool = Field(False, description="coarser scans for fast tests (industrial: P/4, <= 400 profiles per revolution)")
     revolutions: float = Field(1.0, gt=0, le=10)
@@ -149,13 +150,32 @@ class SimConfig(_Model):
     parts: PartsConfig = PartsConfig()
     robot: RobotConfig = RobotConfig()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        """``preset`` fills the scanner and stage fields the input does not set, so
+        ``SimConfig(preset="industrial")`` (e.g. from a TOML file) is the industrial cell."""
+        if not isinstance(data, dict):
+            return data
+        name = data.get("preset", "paper")
+        if name not in PRESETS:
+            return data
+        data = dict(data)
+        for section in ("scanner", "stage"):
+            given = data.get(section) or {}
+            if isinstance(given, BaseModel):
+                given = given.model_dump(exclude_unset=True)
+            merged = dict(PRESETS[name].get(section, {}))
+            merged.update(given)
+            data[section] = merged
+        return data
+
     @classmethod
     def preset_config(cls, name: str = "paper", **overrides: Any) -> "SimConfig":
         """The named preset (``paper`` or ``industrial``) with ``__``-nested keyword overrides."""
         if name not in PRESETS:
             raise ConfigError(f"sim preset {name!r} unknown; expected one of {sorted(PRESETS)}")
-        data: dict[str, Any] = {"preset": name, "scanner": dict(PRESETS[name]["scanner"]),
-                                "stage": dict(PRESETS[name].get("stage", {}))}
+        data: dict[str, Any] = {"preset": name}
         for key, value in overrides.items():
             parts = key.split("__")
             node = data
@@ -207,7 +227,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # A current industrial head (Keyence LJ-X / Gocator 2500-class): 2560 points, 4 kHz.
     "industrial": {
         "scanner": {"model": "industrial line scanner (2560 px, 4 kHz)", "points_per_profile": 2560,
-                    "x_pitch_mm": 0.05, "z_resolution_mm": 0.005, "z_noise_mm": 0.004, "z_quantum_mm": 0.0005,
+                    "x_pitch_mm": 0.05, "z_resolution_mm": 0.01, "z_noise_mm": 0.004, "z_quantum_mm": 0.0005,
                     "line_rate_hz": 4000.0, "step_threshold_mm": 0.1, "false_feature_height_mm": 0.03,
                     "speckle_height_mm": (0.3, 2.0)},
         "stage": {"nominal_speed_rad_s": 12.566370614359172},
