@@ -856,11 +856,11 @@ pub fn circle_kcr_std(phi: &[f64], sigma: f64) -> Result<[f64; 3]> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// Deterministic Gaussian noise (xorshift + Box-Muller) so tests need no extra crate.
-    pub(crate) struct Rng(u64);
+    pub struct Rng(u64);
     impl Rng {
         pub fn new(seed: u64) -> Self {
             Rng(seed.wrapping_mul(0x9E3779B97F4A7C15) | 1)

@@ -1,1 +1,747 @@
-//! (module under construction)
+//! Joint estimator of the rotation axis, the scanner poses and an eccentrically mounted cylinder
+//! from every valid point of every profile of one or more scan stations at once.
+//!
+//! ## Model
+//! Frames as in CONVENTIONS: the stage frame S has +x_S on the true rotation axis; a point fixed
+//! in the part is at `p_S = Rx(theta) T_S_P0 p_P`. The standard part is a cylinder of radius `r`
+//! whose centre line at theta = 0 is, in S,
+//! `c(s) = (s, c_y + w_y s, c_z + w_z s)`, so `alpha_rc = atan(|(w_y, w_z)|)` and the
+//! eccentricity in the plane `x_S = s` is `|(c_y + w_y s, c_z + w_z s)|`.
+//! A profile point `(x, 0, z)` of station k (laser frame L_k) is at `p_S = T_S_Lk (x, 0, z)`;
+//! undoing the stage rotation, `q = Rx(-theta) p_S` must lie on the cylinder, so the residual is
+//! the point-to-cylinder distance `f = |(q - c_0) - ((q - c_0).u) u| - r`, `c_0 = (0, c_y, c_z)`,
+//! `u = (1, w_y, w_z) / |(1, w_y, w_z)|`.
+//!
+//! ## Unknowns and gauge
+//! The poses are refined by a shared small rotation `omega` (about a pivot on the axis at each
+//! station, `(x_S of the laser origin, 0, 0)`, which decouples rotation from translation) and a
+//! per-station translation `tau_k`, both in S:
+//! `p_S' = pivot_k + exp([omega]x) (p_S - pivot_k) + tau_k`; plus the cylinder `(c_y, c_z, w_y,
+//! w_z, r)`. Which of these are free is the caller's choice ([`Freedom`]): for a cross-section
+//! scan, the roll about x_S (identical to an encoder phase, hence to the centre line's phase) and
+//! the translation along x_S (a cylinder is invariant along its axis) are unobservable and held;
+//! with one station `w_y, w_z` (the tilt alpha_rc) are unobservable too. For the longitudinal
+//! mount the cylinder is known from the cross-section scans and the pose is free except along
+//! the axis.
+//!
+//! ## Solver
+//! Levenberg-Marquardt on the weighted normal equations, accumulated in parallel (rayon) over
+//! profiles; each point touches 11 columns (omega, tau_k, cylinder), so per-station 11x11 blocks
+//! are summed and scattered into the full matrix. Robust weights (Huber/Tukey) are recomputed
+//! from the median absolute residual of a subsample each outer iteration. The covariance of the
+//! free parameters is `sigma_hat^2 (J^T W J)^-1` with `sigma_hat^2` the weighted residual
+//! variance over the degrees of freedom; derived figures get their standard deviations by
+//! propagating it (done by the caller).
+//!
+//! Derivatives (with `n` the unit radial direction of `q - c_0` perpendicular to `u`,
+//! `n_S = Rx(theta) n`, `v = p_S - pivot_k`, `a = (q - c_0).u`):
+//! `df/domega = v x n_S`, `df/dtau = n_S`, `df/dc_y = -n_y`, `df/dc_z = -n_z`,
+//! `df/dw_y = -a n_y / |(1,w_y,w_z)|`, `df/dw_z = -a n_z / |(1,w_y,w_z)|`, `df/dr = -1`.
+
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix4, Rotation3, SMatrix, SVector, Vector3};
+use rayon::prelude::*;
+
+use crate::conic::Robust;
+use crate::error::{Error, Result};
+
+/// Number of parameters one residual depends on: omega (3), tau_k (3), cylinder (5).
+const LOCAL: usize = 11;
+
+/// The profiles of one scan pass (or several passes of one mount): an (M, P) grid of laser-frame
+/// points (x_L, z_L in mm, row-major, NaN = invalid), the stage angle of each profile (rad) and
+/// its station index.
+#[derive(Debug, Clone, Copy)]
+pub struct Profiles<'a> {
+    /// x_L of each point, mm, M*P values.
+    pub x: &'a [f64],
+    /// z_L of each point, mm, M*P values.
+    pub z: &'a [f64],
+    /// Number of profiles M.
+    pub m: usize,
+    /// Points per profile P.
+    pub p: usize,
+    /// Stage angle of each profile, rad (M values).
+    pub theta: &'a [f64],
+    /// Station index of each profile (M values, < number of poses).
+    pub station: &'a [usize],
+}
+
+/// The current estimate: each station's scanner pose in the stage frame and the cylinder.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CylinderModel {
+    /// `T_S_Lk`, one 4x4 rigid transform per station.
+    pub t_stage_laser: Vec<Matrix4<f64>>,
+    /// Centre line at theta = 0 in S: (c_y, c_z) at x_S = 0 and slopes (w_y, w_z), mm and mm/mm.
+    pub centre: [f64; 4],
+    /// Cylinder radius, mm.
+    pub radius: f64,
+}
+
+/// Which parameters are estimated (true) or held (false).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Freedom {
+    /// Shared pose rotation about x_S, y_S, z_S.
+    pub rotation: [bool; 3],
+    /// Per-station translation along x_S, y_S, z_S.
+    pub translation: Vec<[bool; 3]>,
+    /// Centre line (c_y, c_z, w_y, w_z).
+    pub centre: [bool; 4],
+    /// Radius.
+    pub radius: bool,
+}
+
+impl Freedom {
+    fn mask(&self, k: usize) -> Result<Vec<bool>> {
+        if self.translation.len() != k {
+            return Err(Error::input(format!(
+                "joint cylinder fit: translation freedom given for {} stations, expected {k}",
+                self.translation.len()
+            )));
+        }
+        let mut v = self.rotation.to_vec();
+        for t in &self.translation {
+            v.extend_from_slice(t);
+        }
+        v.extend_from_slice(&self.centre);
+        v.push(self.radius);
+        Ok(v)
+    }
+}
+
+/// Options of the joint fit.
+#[derive(Debug, Clone, Copy)]
+pub struct JointOptions {
+    /// Robust weight of the point-to-cylinder residuals.
+    pub robust: Robust,
+    /// Maximum Levenberg-Marquardt iterations.
+    pub max_iter: usize,
+    /// Minimum number of valid points.
+    pub min_points: usize,
+}
+
+impl Default for JointOptions {
+    fn default() -> Self {
+        Self { robust: Robust::Huber, max_iter: 30, min_points: 50 }
+    }
+}
+
+/// Result of the joint fit.
+#[derive(Debug, Clone)]
+pub struct JointFit {
+    /// The refined model.
+    pub model: CylinderModel,
+    /// Pivot (on x_S) of each station's rotation parameters, mm: the linearisation point of the
+    /// covariance below.
+    pub pivots: Vec<f64>,
+    /// Names of all parameters, in order (free or held).
+    pub names: Vec<String>,
+    /// Free flag per parameter.
+    pub free: Vec<bool>,
+    /// Covariance of all parameters at the solution (rows/columns of held parameters are 0):
+    /// omega (rad), tau (mm), centre (mm, mm/mm), radius (mm).
+    pub covariance: DMatrix<f64>,
+    /// RMS of the residuals of the inliers, mm.
+    pub rms: f64,
+    /// Robust scale of the residuals (1.4826 MAD), mm.
+    pub sigma: f64,
+    /// Valid points used.
+    pub n_points: usize,
+    /// Points within 3 sigma.
+    pub n_inliers: usize,
+    /// LM iterations taken.
+    pub iterations: usize,
+    /// RMS residual of each profile's inliers (0 for a profile without valid points), mm.
+    pub profile_rms: Vec<f64>,
+}
+
+struct StationPrep {
+    r0: Vector3<f64>,
+    r1: Vector3<f64>,
+    r2: Vector3<f64>,
+    t: Vector3<f64>,
+    pivot: Vector3<f64>,
+}
+
+fn prep(model: &CylinderModel, pivots: &[f64]) -> Vec<StationPrep> {
+    model
+        .t_stage_laser
+        .iter()
+        .zip(pivots)
+        .map(|(t, &px)| StationPrep {
+            r0: Vector3::new(t[(0, 0)], t[(1, 0)], t[(2, 0)]),
+            r1: Vector3::new(t[(0, 1)], t[(1, 1)], t[(2, 1)]),
+            r2: Vector3::new(t[(0, 2)], t[(1, 2)], t[(2, 2)]),
+            t: Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]),
+            pivot: Vector3::new(px, 0.0, 0.0),
+        })
+        .collect()
+}
+
+/// 3-D point-to-cylinder residual, its local Jacobian (omega, tau, cy, cz, wy, wz, r) and the
+/// in-plane factor `g = |projection of the surface normal onto the laser plane|`.
+#[inline]
+fn point_residual_3d(
+    st: &StationPrep,
+    ct: f64,
+    stt: f64,
+    x: f64,
+    z: f64,
+    centre: &[f64; 4],
+    radius: f64,
+) -> (f64, SVector<f64, LOCAL>, f64) {
+    let p_s = st.r0 * x + st.r2 * z + st.t;
+    let q = Vector3::new(p_s.x, ct * p_s.y + stt * p_s.z, -stt * p_s.y + ct * p_s.z);
+    let w = q - Vector3::new(0.0, centre[0], centre[1]);
+    let ut = Vector3::new(1.0, centre[2], centre[3]);
+    let nu = ut.norm();
+    let u = ut / nu;
+    let a = w.dot(&u);
+    let perp = w - u * a;
+    let rho = perp.norm().max(1e-300);
+    let n = perp / rho;
+    let n_s = Vector3::new(n.x, ct * n.y - stt * n.z, stt * n.y + ct * n.z);
+    let v = p_s - st.pivot;
+    let dw = v.cross(&n_s);
+    let j = SVector::<f64, LOCAL>::from_column_slice(&[
+        dw.x, dw.y, dw.z, n_s.x, n_s.y, n_s.z, -n.y, -n.z, -a * n.y / nu, -a * n.z / nu, -1.0,
+    ]);
+    // In-plane distance: the noise lives in the laser plane, where a surface crossed obliquely
+    // is farther (by 1/g) than in 3-D; without this the fit prefers a tilted plane because
+    // tilting shrinks the noise (see module docs).
+    let ny = n_s.dot(&st.r1);
+    let g = (1.0 - ny * ny).max(1e-4).sqrt();
+    (rho - radius, j, g)
+}
+
+/// In-plane residual `f / g` and its Jacobian `J / g` (the derivative of `g`, which multiplies
+/// the residual itself, is left out: Gauss-Newton's usual small-residual approximation).
+#[inline]
+fn point_residual(
+    st: &StationPrep,
+    ct: f64,
+    stt: f64,
+    x: f64,
+    z: f64,
+    centre: &[f64; 4],
+    radius: f64,
+) -> (f64, SVector<f64, LOCAL>) {
+    let (f, j, g) = point_residual_3d(st, ct, stt, x, z, centre, radius);
+    (f / g, j / g)
+}
+
+fn validate(profiles: &Profiles<'_>, model: &CylinderModel) -> Result<()> {
+    let (m, p) = (profiles.m, profiles.p);
+    if profiles.x.len() != m * p || profiles.z.len() != m * p {
+        return Err(Error::input(format!(
+            "joint cylinder fit: x/z hold {}/{} values; expected M*P = {m}*{p}",
+            profiles.x.len(),
+            profiles.z.len()
+        )));
+    }
+    if profiles.theta.len() != m || profiles.station.len() != m {
+        return Err(Error::input(format!(
+            "joint cylinder fit: theta/station hold {}/{} values; expected one per profile (M = {m})",
+            profiles.theta.len(),
+            profiles.station.len()
+        )));
+    }
+    let k = model.t_stage_laser.len();
+    if k == 0 {
+        return Err(Error::input("joint cylinder fit: no station poses given"));
+    }
+    if let Some(bad) = profiles.station.iter().find(|&&s| s >= k) {
+        return Err(Error::input(format!("joint cylinder fit: station index {bad} >= number of poses {k}")));
+    }
+    crate::error::ensure_finite(profiles.theta, "joint cylinder fit theta")?;
+    crate::error::ensure_finite(&model.centre, "joint cylinder fit initial centre line")?;
+    if !(model.radius.is_finite() && model.radius > 0.0) {
+        return Err(Error::input(format!("joint cylinder fit: initial radius {} must be positive", model.radius)));
+    }
+    for (i, t) in model.t_stage_laser.iter().enumerate() {
+        crate::frames::validate_rigid(t, &format!("T_stage_laser[{i}]"))?;
+    }
+    Ok(())
+}
+
+struct Acc {
+    blocks: Vec<(SMatrix<f64, LOCAL, LOCAL>, SVector<f64, LOCAL>)>,
+    cost: f64,
+}
+
+impl Acc {
+    fn new(k: usize) -> Self {
+        Acc { blocks: vec![(SMatrix::zeros(), SVector::zeros()); k], cost: 0.0 }
+    }
+    fn merge(mut self, other: Acc) -> Acc {
+        for (a, b) in self.blocks.iter_mut().zip(other.blocks) {
+            a.0 += b.0;
+            a.1 += b.1;
+        }
+        self.cost += other.cost;
+        self
+    }
+}
+
+/// Weighted cost, normal equations (full parameter space) for the current model.
+fn accumulate(
+    profiles: &Profiles<'_>,
+    model: &CylinderModel,
+    pivots: &[f64],
+    robust: Robust,
+    scale: f64,
+) -> (DMatrix<f64>, DVector<f64>, f64) {
+    let k = model.t_stage_laser.len();
+    let st = prep(model, pivots);
+    let p = profiles.p;
+    let acc = (0..profiles.m)
+        .into_par_iter()
+        .fold(
+            || Acc::new(k),
+            |mut acc, i| {
+                let s = &st[profiles.station[i]];
+                let (stt, ct) = profiles.theta[i].sin_cos();
+                let block = &mut acc.blocks[profiles.station[i]];
+                for j in i * p..(i + 1) * p {
+                    let (x, z) = (profiles.x[j], profiles.z[j]);
+                    if !(x.is_finite() && z.is_finite()) {
+                        continue;
+                    }
+                    let (r, jac) = point_residual(s, ct, stt, x, z, &model.centre, model.radius);
+                    let w = robust.weight(r, scale);
+                    if w == 0.0 {
+                        continue;
+                    }
+                    block.0.ger(w, &jac, &jac, 1.0);
+                    block.1 += jac * (w * r);
+                    acc.cost += w * r * r;
+                }
+                acc
+            },
+        )
+        .reduce(|| Acc::new(k), Acc::merge);
+    let n = 3 + 3 * k + 5;
+    let mut jtj = DMatrix::<f64>::zeros(n, n);
+    let mut jtr = DVector::<f64>::zeros(n);
+    for (s, (b, g)) in acc.blocks.iter().enumerate() {
+        let idx: Vec<usize> = (0..3).chain(3 + 3 * s..6 + 3 * s).chain(3 + 3 * k..n).collect();
+        for (a, &ia) in idx.iter().enumerate() {
+            jtr[ia] += g[a];
+            for (bb, &ib) in idx.iter().enumerate() {
+                jtj[(ia, ib)] += b[(a, bb)];
+            }
+        }
+    }
+    (jtj, jtr, acc.cost)
+}
+
+/// All residuals (NaN for invalid points), in grid order.
+fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> Vec<f64> {
+    let st = prep(model, pivots);
+    let p = profiles.p;
+    let mut out = vec![f64::NAN; profiles.m * p];
+    out.par_chunks_mut(p.max(1)).enumerate().for_each(|(i, row)| {
+        let s = &st[profiles.station[i]];
+        let (stt, ct) = profiles.theta[i].sin_cos();
+        for (jj, r) in row.iter_mut().enumerate() {
+            let j = i * p + jj;
+            let (x, z) = (profiles.x[j], profiles.z[j]);
+            if x.is_finite() && z.is_finite() {
+                *r = point_residual(s, ct, stt, x, z, &model.centre, model.radius).0;
+            }
+        }
+    });
+    out
+}
+
+/// Robust scale from a subsample (at most ~200k residuals) of the finite residuals.
+fn robust_scale(res: &[f64]) -> f64 {
+    let n_valid = res.iter().filter(|r| r.is_finite()).count();
+    let stride = (n_valid / 200_000).max(1);
+    let mut sample: Vec<f64> = res.iter().filter(|r| r.is_finite()).step_by(stride).map(|r| r.abs()).collect();
+    if sample.is_empty() {
+        return 0.0;
+    }
+    let mid = sample.len() / 2;
+    let (_, m, _) = sample.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    1.4826 * *m
+}
+
+/// Apply a full-length parameter step to the model.
+fn apply_step(model: &CylinderModel, pivots: &[f64], step: &DVector<f64>) -> CylinderModel {
+    let k = model.t_stage_laser.len();
+    let omega = Vector3::new(step[0], step[1], step[2]);
+    let rot = Rotation3::new(omega);
+    let rm: Matrix3<f64> = *rot.matrix();
+    let t_stage_laser = model
+        .t_stage_laser
+        .iter()
+        .enumerate()
+        .map(|(s, t)| {
+            let pivot = Vector3::new(pivots[s], 0.0, 0.0);
+            let r = t.fixed_view::<3, 3>(0, 0).into_owned();
+            let tr = Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]);
+            let tau = Vector3::new(step[3 + 3 * s], step[4 + 3 * s], step[5 + 3 * s]);
+            let r_new = rm * r;
+            // Re-orthonormalise so round-off never accumulates over iterations.
+            let r_new = Rotation3::from_matrix_unchecked(r_new).renormalize_and_get();
+            let t_new = pivot + rm * (tr - pivot) + tau;
+            let mut out = Matrix4::identity();
+            out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_new);
+            out[(0, 3)] = t_new.x;
+            out[(1, 3)] = t_new.y;
+            out[(2, 3)] = t_new.z;
+            out
+        })
+        .collect();
+    let o = 3 + 3 * k;
+    CylinderModel {
+        t_stage_laser,
+        centre: [model.centre[0] + step[o], model.centre[1] + step[o + 1], model.centre[2] + step[o + 2], model.centre[3] + step[o + 3]],
+        radius: model.radius + step[o + 4],
+    }
+}
+
+trait Renorm {
+    fn renormalize_and_get(self) -> Matrix3<f64>;
+}
+impl Renorm for Rotation3<f64> {
+    fn renormalize_and_get(mut self) -> Matrix3<f64> {
+        self.renormalize();
+        *self.matrix()
+    }
+}
+
+/// Parameter names in the order of the full parameter vector.
+pub fn parameter_names(k: usize) -> Vec<String> {
+    let mut names: Vec<String> = ["omega_x", "omega_y", "omega_z"].iter().map(|s| s.to_string()).collect();
+    for s in 0..k {
+        for a in ["x", "y", "z"] {
+            names.push(format!("tau{s}_{a}"));
+        }
+    }
+    for n in ["c_y", "c_z", "w_y", "w_z", "radius"] {
+        names.push(n.to_string());
+    }
+    names
+}
+
+/// Refine `init` by robust Levenberg-Marquardt over every valid point; see the module docs.
+///
+/// Errors (`Calibration`): fewer than `min_points` valid points, a singular problem (a free
+/// parameter the data cannot observe), or a solution that is not finite.
+pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedom, opts: &JointOptions) -> Result<JointFit> {
+    validate(profiles, init)?;
+    let k = init.t_stage_laser.len();
+    let free = freedom.mask(k)?;
+    let n_full = free.len();
+    let idx: Vec<usize> = (0..n_full).filter(|&i| free[i]).collect();
+    let nf = idx.len();
+    let n_points = profiles.x.iter().zip(profiles.z).filter(|(a, b)| a.is_finite() && b.is_finite()).count();
+    if n_points < opts.min_points.max(nf + 1) {
+        return Err(Error::Calibration(format!(
+            "joint cylinder fit: {n_points} valid points, need at least {}",
+            opts.min_points.max(nf + 1)
+        )));
+    }
+    let pivots: Vec<f64> = init.t_stage_laser.iter().map(|t| t[(0, 3)]).collect();
+    let mut model = init.clone();
+    let mut res = residuals(profiles, &model, &pivots);
+    let mut scale = robust_scale(&res).max(1e-9);
+    let mut lambda = 1e-4;
+    let mut iterations = 0;
+    for _ in 0..opts.max_iter {
+        iterations += 1;
+        let (jtj, jtr, cost) = accumulate(profiles, &model, &pivots, opts.robust, scale);
+        let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
+        let g = DVector::from_fn(nf, |r, _| jtr[idx[r]]);
+        let mut accepted = false;
+        let mut small = false;
+        for _ in 0..8 {
+            let mut damped = a.clone();
+            for i in 0..nf {
+                damped[(i, i)] += lambda * a[(i, i)].max(1e-12);
+            }
+            let Some(ch) = damped.cholesky() else {
+                lambda *= 10.0;
+                continue;
+            };
+            let step_free = ch.solve(&(-&g));
+            let mut step = DVector::<f64>::zeros(n_full);
+            for (r, &i) in idx.iter().enumerate() {
+                step[i] = step_free[r];
+            }
+            let trial = apply_step(&model, &pivots, &step);
+            let (_, _, trial_cost) = accumulate_cost_only(profiles, &trial, &pivots, opts.robust, scale);
+            if trial_cost.is_finite() && trial_cost <= cost {
+                // Convergence on the predicted decrease relative to the cost.
+                small = (cost - trial_cost) <= 1e-10 * cost.max(1e-300);
+                model = trial;
+                lambda = (lambda * 0.3).max(1e-10);
+                accepted = true;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        res = residuals(profiles, &model, &pivots);
+        scale = robust_scale(&res).max(1e-9);
+        if !accepted || small {
+            break;
+        }
+    }
+    let (jtj, _, _) = accumulate(profiles, &model, &pivots, opts.robust, scale);
+    let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
+    let (mut wss, mut sw, mut ss_in, mut n_in) = (0.0, 0.0, 0.0, 0usize);
+    let limit = 3.0 * scale;
+    let mut profile_rms = vec![0.0; profiles.m];
+    for i in 0..profiles.m {
+        let (mut s, mut c) = (0.0, 0usize);
+        for &r in &res[i * profiles.p..(i + 1) * profiles.p] {
+            if !r.is_finite() {
+                continue;
+            }
+            let w = opts.robust.weight(r, scale);
+            wss += w * r * r;
+            sw += w;
+            if r.abs() <= limit {
+                ss_in += r * r;
+                n_in += 1;
+                s += r * r;
+                c += 1;
+            }
+        }
+        profile_rms[i] = if c > 0 { (s / c as f64).sqrt() } else { 0.0 };
+    }
+    let s2 = wss / (sw - nf as f64).max(1.0);
+    let inv = a.clone().try_inverse().ok_or_else(|| {
+        Error::Calibration("joint cylinder fit: the data cannot observe every free parameter (singular normal matrix)".into())
+    })?;
+    let mut cov = DMatrix::<f64>::zeros(n_full, n_full);
+    for (r, &i) in idx.iter().enumerate() {
+        for (c, &j) in idx.iter().enumerate() {
+            cov[(i, j)] = s2 * inv[(r, c)];
+        }
+    }
+    let rms = if n_in > 0 { (ss_in / n_in as f64).sqrt() } else { f64::INFINITY };
+    let finite = rms.is_finite()
+        && cov.iter().all(|v| v.is_finite())
+        && model.centre.iter().all(|v| v.is_finite())
+        && model.radius.is_finite()
+        && model.t_stage_laser.iter().all(|t| t.iter().all(|v| v.is_finite()));
+    if !finite {
+        return Err(Error::Calibration("joint cylinder fit: the solution is not finite".into()));
+    }
+    Ok(JointFit {
+        model,
+        pivots,
+        names: parameter_names(k),
+        free,
+        covariance: cov,
+        rms,
+        sigma: scale,
+        n_points,
+        n_inliers: n_in,
+        iterations,
+        profile_rms,
+    })
+}
+
+/// Weighted cost only (no Jacobian): used to test LM trial steps cheaply.
+fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64], robust: Robust, scale: f64) -> ((), (), f64) {
+    let st = prep(model, pivots);
+    let p = profiles.p;
+    let cost = (0..profiles.m)
+        .into_par_iter()
+        .map(|i| {
+            let s = &st[profiles.station[i]];
+            let (stt, ct) = profiles.theta[i].sin_cos();
+            let mut c = 0.0;
+            for j in i * p..(i + 1) * p {
+                let (x, z) = (profiles.x[j], profiles.z[j]);
+                if x.is_finite() && z.is_finite() {
+                    let r = point_residual(s, ct, stt, x, z, &model.centre, model.radius).0;
+                    c += robust.weight(r, scale) * r * r;
+                }
+            }
+            c
+        })
+        .sum();
+    ((), (), cost)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conic::tests::Rng;
+
+    fn rx(t: f64) -> Matrix4<f64> {
+        let (s, c) = t.sin_cos();
+        Matrix4::new(1.0, 0.0, 0.0, 0.0, 0.0, c, -s, 0.0, 0.0, s, c, 0.0, 0.0, 0.0, 0.0, 1.0)
+    }
+
+    fn pose(axis: Vector3<f64>, angle: f64, t: Vector3<f64>) -> Matrix4<f64> {
+        let r = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        m[(0, 3)] = t.x;
+        m[(1, 3)] = t.y;
+        m[(2, 3)] = t.z;
+        m
+    }
+
+    /// Cross-section scanner at axial position s looking down (-z_S): laser x along y_S, laser
+    /// normal y_L along -x_S... chosen so that the laser plane is x_S = s (nominal).
+    fn nominal_cross(s: f64) -> Matrix4<f64> {
+        // columns: x_L -> y_S, y_L -> x_S, z_L -> -z_S would be left-handed; use z_L -> z_S
+        // with x_L -> -y_S: det([-y, x, z]) = +1.
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0));
+        m[(0, 3)] = s;
+        m[(2, 3)] = 80.0; // scanner 80 mm above the axis
+        m
+    }
+
+    /// Ray-cast a cylinder (true model) with laser rays along -z_L from x_L in [-span, span].
+    fn scan(truth: &CylinderModel, m_per: usize, p: usize, sigma: f64, rng: &mut Rng) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<usize>) {
+        let k = truth.t_stage_laser.len();
+        let (mut xs, mut zs, mut th, mut stn) = (vec![], vec![], vec![], vec![]);
+        let ut = Vector3::new(1.0, truth.centre[2], truth.centre[3]).normalize();
+        let c0 = Vector3::new(0.0, truth.centre[0], truth.centre[1]);
+        for s in 0..k {
+            for i in 0..m_per {
+                let theta = 2.0 * std::f64::consts::PI * i as f64 / m_per as f64 + 0.1;
+                // Part frame at theta=0 (S coordinates) -> laser frame.
+                let t_l_p = truth.t_stage_laser[s].try_inverse().unwrap() * rx(theta);
+                let t_p_l = t_l_p.try_inverse().unwrap();
+                for j in 0..p {
+                    let x = -18.0 + 36.0 * j as f64 / (p - 1) as f64;
+                    // Ray (x, 0, z) for z decreasing; in P0 coords: o + t d.
+                    let o = (t_p_l * nalgebra::Vector4::new(x, 0.0, 0.0, 1.0)).xyz();
+                    let d = (t_p_l * nalgebra::Vector4::new(0.0, 0.0, -1.0, 0.0)).xyz();
+                    // |((o + t d) - c0) x u| = r: quadratic in t.
+                    let a0 = (o - c0).cross(&ut);
+                    let b0 = d.cross(&ut);
+                    let (qa, qb, qc) = (b0.dot(&b0), 2.0 * a0.dot(&b0), a0.dot(&a0) - truth.radius * truth.radius);
+                    let disc = qb * qb - 4.0 * qa * qc;
+                    th.push(0.0);
+                    if disc < 0.0 {
+                        xs.push(f64::NAN);
+                        zs.push(f64::NAN);
+                        continue;
+                    }
+                    let t = (-qb - disc.sqrt()) / (2.0 * qa);
+                    xs.push(x + sigma * rng.normal());
+                    zs.push(-t + sigma * rng.normal());
+                }
+                th.truncate(th.len() - p);
+                th.push(theta);
+                stn.push(s);
+            }
+        }
+        (xs, zs, th, stn)
+    }
+
+    #[test]
+    fn recovers_axis_tilt_eccentricity_and_radius_from_three_stations() {
+        let stations = [40.0, 90.0, 140.0];
+        // Truth: stage axis tilted 0.3 deg against the laser normal; per-station lateral slide error.
+        let err = pose(Vector3::new(0.2, 1.0, 0.6), 0.3f64.to_radians(), Vector3::new(0.0, 0.15, -0.1));
+        let truth = CylinderModel {
+            t_stage_laser: stations.iter().enumerate().map(|(i, &s)| {
+                let mut t = err * nominal_cross(s);
+                t[(1, 3)] += 0.02 * i as f64;
+                t
+            }).collect(),
+            centre: [0.35, -0.45, 0.004, -0.003],
+            radius: 25.0,
+        };
+        let mut rng = Rng::new(42);
+        let (x, z, theta, station) = scan(&truth, 180, 300, 0.03, &mut rng);
+        let m = theta.len();
+        let profiles = Profiles { x: &x, z: &z, m, p: 300, theta: &theta, station: &station };
+        let init = CylinderModel {
+            t_stage_laser: stations.iter().map(|&s| nominal_cross(s)).collect(),
+            centre: [0.0, 0.0, 0.0, 0.0],
+            radius: 25.3,
+        };
+        let freedom = Freedom {
+            rotation: [false, true, true],
+            translation: vec![[false, true, true]; 3],
+            centre: [true; 4],
+            radius: true,
+        };
+        let fit = fit_joint(&profiles, &init, &freedom, &JointOptions::default()).unwrap();
+        let c = fit.model.centre;
+        let sd = |name: &str| {
+            let i = fit.names.iter().position(|n| n == name).unwrap();
+            fit.covariance[(i, i)].sqrt()
+        };
+        assert!((fit.model.radius - 25.0).abs() < 0.002, "radius {}", fit.model.radius);
+        assert!((c[2] - 0.004).abs() < 4.0 * sd("w_y") && (c[3] + 0.003).abs() < 4.0 * sd("w_z"), "{c:?}");
+        // Eccentricity vector where each station's laser plane meets the axis (gauge-free).
+        for (te_, tt_) in fit.model.t_stage_laser.iter().zip(&truth.t_stage_laser) {
+            let s_of = |t: &Matrix4<f64>| {
+                let (n, o) = (Vector3::new(t[(0, 1)], t[(1, 1)], t[(2, 1)]), Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]));
+                n.dot(&o) / n.x
+            };
+            let (se, st_) = (s_of(te_), s_of(tt_));
+            let ee = (c[0] + c[2] * se, c[1] + c[3] * se);
+            let et = (0.35 + 0.004 * st_, -0.45 - 0.003 * st_);
+            assert!((ee.0 - et.0).abs() < 0.003 && (ee.1 - et.1).abs() < 0.003, "eccentricity {ee:?} vs {et:?}");
+        }
+        // Laser tilt: angle between the laser normal y_L (in S) and x_S.
+        let tilt = |t: &Matrix4<f64>| Vector3::new(t[(0, 1)], t[(1, 1)], t[(2, 1)]).angle(&Vector3::x());
+        let (te, tt) = (tilt(&fit.model.t_stage_laser[0]), tilt(&truth.t_stage_laser[0]));
+        // Laser tilt is observable only to second order in a cross-section: within 3 of its std.
+        let tilt_sd = (sd("omega_y").powi(2) + sd("omega_z").powi(2)).sqrt();
+        assert!((te - tt).abs() < 3.0 * tilt_sd, "tilt {} vs {} (sd {})", te.to_degrees(), tt.to_degrees(), tilt_sd.to_degrees());
+        assert!((fit.rms - 0.03).abs() < 0.003, "rms {}", fit.rms);
+        assert!(sd("w_y") > 0.0 && sd("w_y") < 1e-3);
+    }
+
+    #[test]
+    fn too_few_points_and_bad_stations_are_errors() {
+        let init = CylinderModel { t_stage_laser: vec![nominal_cross(0.0)], centre: [0.0; 4], radius: 25.0 };
+        let x = vec![f64::NAN; 20];
+        let z = vec![f64::NAN; 20];
+        let theta = vec![0.0; 2];
+        let station = vec![0usize; 2];
+        let profiles = Profiles { x: &x, z: &z, m: 2, p: 10, theta: &theta, station: &station };
+        let fr = Freedom { rotation: [false; 3], translation: vec![[false, true, true]], centre: [true, true, false, false], radius: true };
+        let e = fit_joint(&profiles, &init, &fr, &JointOptions::default()).unwrap_err();
+        assert!(matches!(e, Error::Calibration(_)) && e.to_string().contains("valid points"), "{e}");
+        let station = vec![0usize, 3];
+        let profiles = Profiles { station: &station, ..profiles };
+        assert!(matches!(fit_joint(&profiles, &init, &fr, &JointOptions::default()), Err(Error::Input(_))));
+    }
+}
+
+#[cfg(test)]
+mod jacobian_check {
+    use super::*;
+
+    #[test]
+    fn analytic_jacobian_matches_finite_differences() {
+        let mut t = Matrix4::identity();
+        let r = Rotation3::from_euler_angles(0.1, -0.2, 0.3);
+        t.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        t[(0, 3)] = 50.0;
+        t[(1, 3)] = 3.0;
+        t[(2, 3)] = 70.0;
+        let model = CylinderModel { t_stage_laser: vec![t], centre: [0.3, -0.2, 0.01, -0.02], radius: 25.0 };
+        let pivots = [50.0];
+        let (x, z, theta) = (4.0, -60.0, 0.7);
+        let (stt, ct) = f64::sin_cos(theta);
+        let st = prep(&model, &pivots);
+        let (r0, j, _) = point_residual_3d(&st[0], ct, stt, x, z, &model.centre, model.radius);
+        for k in 0..LOCAL {
+            let mut step = DVector::<f64>::zeros(LOCAL);
+            let h = 1e-6;
+            step[k] = h;
+            let m2 = apply_step(&model, &pivots, &step);
+            let st2 = prep(&m2, &pivots);
+            let (r1, _, _) = point_residual_3d(&st2[0], ct, stt, x, z, &m2.centre, m2.radius);
+            let fd = (r1 - r0) / h;
+            assert!((fd - j[k]).abs() < 1e-4 * (1.0 + fd.abs()), "param {k}: fd {fd} analytic {}", j[k]);
+        }
+    }
+}
