@@ -88,6 +88,11 @@ pub struct Freedom {
     pub centre: [bool; 4],
     /// Radius.
     pub radius: bool,
+    /// Optional Gaussian prior (standard deviation, in the parameter's unit) on each parameter
+    /// of the full vector, centred on the initial value; 0 or empty = no prior. A prior makes a
+    /// weakly observable DOF (e.g. the roll of a longitudinal scanner about its line) honest:
+    /// its estimate stays near nominal and its reported deviation approaches the prior's.
+    pub prior_std: Vec<f64>,
 }
 
 impl Freedom {
@@ -449,9 +454,32 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
     let mut scale = robust_scale(&res).max(1e-9);
     let mut lambda = 1e-4;
     let mut iterations = 0;
+    let prior: Vec<f64> = (0..n_full)
+        .map(|i| match freedom.prior_std.get(i) {
+            Some(&sd) if sd > 0.0 && sd.is_finite() => 1.0 / (sd * sd),
+            _ => 0.0,
+        })
+        .collect();
+    let mut deviation = DVector::<f64>::zeros(n_full);
+    let add_prior = |jtj: &mut DMatrix<f64>, jtr: &mut DVector<f64>, dev: &DVector<f64>, scale: f64| -> f64 {
+        let mut c = 0.0;
+        for i in 0..n_full {
+            if prior[i] > 0.0 {
+                let w = scale * scale * prior[i];
+                jtj[(i, i)] += w;
+                jtr[i] += w * dev[i];
+                c += w * dev[i] * dev[i];
+            }
+        }
+        c
+    };
+    let prior_cost = |dev: &DVector<f64>, scale: f64| -> f64 {
+        (0..n_full).map(|i| scale * scale * prior[i] * dev[i] * dev[i]).sum()
+    };
     for _ in 0..opts.max_iter {
         iterations += 1;
-        let (jtj, jtr, cost) = accumulate(profiles, &model, &pivots, opts.robust, scale);
+        let (mut jtj, mut jtr, mut cost) = accumulate(profiles, &model, &pivots, opts.robust, scale);
+        cost += add_prior(&mut jtj, &mut jtr, &deviation, scale);
         let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
         let g = DVector::from_fn(nf, |r, _| jtr[idx[r]]);
         let mut accepted = false;
@@ -472,7 +500,9 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             }
             let trial = apply_step(&model, &pivots, &step);
             let (_, _, trial_cost) = accumulate_cost_only(profiles, &trial, &pivots, opts.robust, scale);
+            let trial_cost = trial_cost + prior_cost(&(&deviation + &step), scale);
             if trial_cost.is_finite() && trial_cost <= cost {
+                deviation += &step;
                 // Convergence on the predicted decrease relative to the cost.
                 small = (cost - trial_cost) <= 1e-10 * cost.max(1e-300);
                 model = trial;
@@ -488,7 +518,8 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             break;
         }
     }
-    let (jtj, _, _) = accumulate(profiles, &model, &pivots, opts.robust, scale);
+    let (mut jtj, mut jtr_final, _) = accumulate(profiles, &model, &pivots, opts.robust, scale);
+    add_prior(&mut jtj, &mut jtr_final, &deviation, scale);
     let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
     let (mut wss, mut sw, mut ss_in, mut n_in) = (0.0, 0.0, 0.0, 0usize);
     let limit = 3.0 * scale;
@@ -668,6 +699,7 @@ mod tests {
             translation: vec![[false, true, true]; 3],
             centre: [true; 4],
             radius: true,
+            prior_std: vec![],
         };
         let fit = fit_joint(&profiles, &init, &freedom, &JointOptions::default()).unwrap();
         let c = fit.model.centre;
@@ -706,7 +738,7 @@ mod tests {
         let theta = vec![0.0; 2];
         let station = vec![0usize; 2];
         let profiles = Profiles { x: &x, z: &z, m: 2, p: 10, theta: &theta, station: &station };
-        let fr = Freedom { rotation: [false; 3], translation: vec![[false, true, true]], centre: [true, true, false, false], radius: true };
+        let fr = Freedom { rotation: [false; 3], translation: vec![[false, true, true]], centre: [true, true, false, false], radius: true, prior_std: vec![] };
         let e = fit_joint(&profiles, &init, &fr, &JointOptions::default()).unwrap_err();
         assert!(matches!(e, Error::Calibration(_)) && e.to_string().contains("valid points"), "{e}");
         let station = vec![0usize, 3];
