@@ -233,13 +233,17 @@ def _eq_residual(xA: float, s: float, l_ab: float, psi: float, sin_bA: float, si
     return np.array([abs(v_ab1[2]) / np.linalg.norm(v_ab1) - sin_bA, abs(v_a1b[2]) / np.linalg.norm(v_a1b) - sin_bB])
 
 
-def solve_paper_equations(l_ab: float, psi: float, beta_A: float, beta_B: float) -> dict[str, Any]:
+def solve_paper_equations(l_ab: float, psi: float, beta_A: float, beta_B: float, *, x_A0: float | None = None,
+                          x_ra0: float = 0.01) -> dict[str, Any]:
     """Solve the corrected Eqs. (6)-(10) for x_A and x_ra by damped Gauss-Newton (numeric
-    Jacobian) from x_A = l_AB / 2, x_ra = 0.01; then Eq. (2) for u_cl and Eq. (1) (with the
-    normalisation of the skew-line distance) for alpha_rc and d_rc. Returns the values and
-    ``converged``; never NaN (an unsolvable set returns the start values and converged=False)."""
+    Jacobian) from x_A = ``x_A0`` (default l_AB / 2), x_ra = ``x_ra0``; then Eq. (2) for u_cl
+    and Eq. (1) (with the normalisation of the skew-line distance) for alpha_rc and d_rc.
+
+    The system is even in x_ra and, for psi near pi, its two equations are nearly dependent, so
+    it has several roots (docs/calibration.md): the root found is the one the start leads to.
+    Returns the values and ``converged``; never NaN."""
     sA, sB = math.sin(beta_A), math.sin(beta_B)
-    x = np.array([l_ab / 2.0, 0.01])
+    x = np.array([l_ab / 2.0 if x_A0 is None else float(x_A0), float(x_ra0)])
     f = _eq_residual(x[0], x[1], l_ab, psi, sA, sB)
     lam = 1e-3
     for _ in range(100):
