@@ -94,6 +94,45 @@ def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.floa
 
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
+def fit_circle(
+    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], method: str = "geometric", robust: str = "none",
+    max_iter: int = 50, min_points: int = 5,
+) -> dict:
+    """One circle through 2-D points (mm, any frame). method: kasa | pratt | taubin | hyper |
+    geometric; robust: none | huber | tukey. Returns center (2,), radius, std (3,) of
+    (x_c, y_c, r), rms, sigma, inliers (N,) bool, n_inliers. CalibrationError if degenerate."""
+def fit_ellipse(
+    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], fixed_minor: float | None = None, geometric: bool = True,
+    robust: str = "none", max_iter: int = 50, min_points: int = 6,
+) -> dict:
+    """Halir-Flusser direct ellipse + geometric refinement (semi-minor fixed if given). Returns
+    center, semi_major, semi_minor, angle (rad from +x), std (5,), rms, sigma, inliers, n_inliers."""
+def fit_circles_batch(
+    x: npt.NDArray[np.float64], z: npt.NDArray[np.float64], method: str = "geometric", robust: str = "none",
+    max_iter: int = 50, min_points: int = 5,
+) -> dict:
+    """A circle per row of (M, P) profile grids (mm, NaN = invalid), parallel, GIL released.
+    Returns params (M, 3) (x_c, z_c, r), std (M, 3), ok (M,), inliers (M, P), rms, sigma,
+    n_inliers (M,), errors [(row, message)] (failed rows hold 0, never NaN)."""
+def fit_ellipses_batch(
+    x: npt.NDArray[np.float64], z: npt.NDArray[np.float64], fixed_minor: float | None = None, geometric: bool = True,
+    robust: str = "none", max_iter: int = 50, min_points: int = 6,
+) -> dict:
+    """An ellipse per row of (M, P) profile grids; params (M, 5) = (x_c, z_c, a, b, angle)."""
+def circle_kcr_std(phi: npt.NDArray[np.float64], sigma: float) -> npt.NDArray[np.float64]:
+    """KCR bound on the std of (x_c, y_c, r) for points at polar angles phi (rad), noise sigma (mm)."""
+def fit_cylinder_joint(
+    x: npt.NDArray[np.float64], z: npt.NDArray[np.float64], theta: npt.NDArray[np.float64],
+    station: npt.NDArray[np.int64], T_stage_laser: npt.NDArray[np.float64], centre: list[float], radius: float,
+    free_rotation: list[bool], free_translation: list[list[bool]], free_centre: list[bool], free_radius: bool,
+    robust: str = "huber", max_iter: int = 30, min_points: int = 50, prior_std: list[float] | None = None,
+) -> dict:
+    """Joint robust LM of the scanner poses T_stage_laser (K, 4, 4) and the eccentric cylinder
+    (centre = c_y, c_z, w_y, w_z at theta = 0 in the stage frame; radius mm) over every valid
+    point of (M, P) laser-frame grids. Returns T_stage_laser, centre, radius, pivots (K,), names,
+    free, covariance (n, n) of the local parameters (docs/calibration.md), rms, sigma, n_points,
+    n_inliers, iterations, profile_rms (M,)."""
+
 # --- registration: ICP, signed distance (owner: registration) ---
 
 # --- planning: tool path, collision, feed (owner: planning) ---

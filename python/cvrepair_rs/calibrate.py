@@ -174,17 +174,28 @@ def _stage_part0(c0: np.ndarray, u: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------ per-profile fits
 
 def profile_fits(scan: Scan, radius_mm: float, params: CalibrationParams) -> dict[str, np.ndarray]:
-    """Robust geometric circle per profile (laser plane x_L, z_L, mm) and the constrained ellipse
-    E_s(theta) (semi-minor = ``radius_mm``) the paper's method uses. Profiles with too few valid
-    points or a failed fit are marked ``ok = False``; their numbers are 0, never NaN."""
+    """Robust geometric circle per profile (laser plane x_L, z_L, mm), batched in Rust.
+    Profiles with too few valid points or a failed fit are marked ``ok = False``; their numbers
+    are 0, never NaN. (The paper's constrained ellipses E_s are fitted only where its method
+    needs them, near the ends A and B of E_i's major axis.)"""
     x = np.ascontiguousarray(scan.x, dtype=np.float64)
     z = np.ascontiguousarray(scan.z, dtype=np.float64)
     circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 30, params.min_points_per_profile)
-    ell = _native.fit_ellipses_batch(x, z, float(radius_mm), True, params.profile_robust, 30, params.min_points_per_profile)
-    ok = circ["ok"] & ell["ok"]
     return {"centre": circ["params"][:, :2], "radius": circ["params"][:, 2], "std": circ["std"], "rms": circ["rms"],
-            "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": ok, "inliers": circ["inliers"],
-            "ellipse": ell["params"], "n_valid": scan.valid.sum(axis=1)}
+            "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": circ["ok"], "inliers": circ["inliers"],
+            "n_valid": scan.valid.sum(axis=1), "profile_robust": params.profile_robust,
+            "min_points": params.min_points_per_profile}
+
+
+def _semi_major_near(scan: Scan, fits: dict[str, Any], rows: np.ndarray, i: int, win: int, radius_mm: float) -> float:
+    """Median semi-major axis of the constrained ellipses E_s (semi-minor = radius) of the
+    profiles within +-win of station row i."""
+    j = rows[np.arange(i - win, i + win + 1) % rows.size]
+    x = np.ascontiguousarray(scan.x[j], dtype=np.float64)
+    z = np.ascontiguousarray(scan.z[j], dtype=np.float64)
+    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 30, fits["min_points"])
+    a = e["params"][e["ok"], 2]
+    return float(np.median(a)) if a.size else float(radius_mm)
 
 
 def _check_station_coverage(scan: Scan, fits: dict[str, np.ndarray], params: CalibrationParams) -> list[np.ndarray]:
@@ -307,7 +318,6 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
     ecc_vec, s_pos = [], []
     for k, rows in enumerate(stations):
         cen = fits["centre"][rows]
-        E = fits["ellipse"][rows]
         theta = scan.theta[rows]
         ei = _native.fit_ellipse(np.ascontiguousarray(cen[:, 0]), np.ascontiguousarray(cen[:, 1]), None, True, "huber")
         a, b, ang = ei["semi_major"], ei["semi_minor"], ei["angle"]
@@ -316,12 +326,8 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
         iA = int(np.argmin(np.linalg.norm(cen - A_pt, axis=1)))
         iB = int(np.argmin(np.linalg.norm(cen - B_pt, axis=1)))
         win = max(2, rows.size // 72)  # average E_s over +-5 deg of rotation around A and B
-
-        def semi_major_near(i: int) -> float:
-            j = np.arange(i - win, i + win + 1) % rows.size
-            return float(np.median(E[j, 2]))
-
-        aA, aB = semi_major_near(iA), semi_major_near(iB)
+        aA = _semi_major_near(scan, fits, rows, iA, win, radius_mm)
+        aB = _semi_major_near(scan, fits, rows, iB, win, radius_mm)
         # beta = asin(r_c / a) (the printed pi/2 - acos(a / r_c) inverts the ratio).
         bA = math.asin(min(1.0, radius_mm / aA)) if aA > 0 else math.pi / 2
         bB = math.asin(min(1.0, radius_mm / aB)) if aB > 0 else math.pi / 2
@@ -636,7 +642,6 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
             "residual_rms_mean_mm": float(np.mean(fits["rms"][rows])),
             "profile_index": rows, "theta_rad": xs.theta[rows], "centre_L_mm": fits["centre"][rows],
             "radius_mm": fits["radius"][rows], "radius_mm_std": fits["std"][rows, 2], "rms_mm": fits["rms"][rows],
-            "ellipse_semi_major_mm": fits["ellipse"][rows, 2],
         })
     joint = {
         "radius_mm": vals["radius_mm"], "radius_mm_std": std["radius_mm"],

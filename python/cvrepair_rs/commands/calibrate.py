@@ -1,7 +1,50 @@
-"""`cvrepair calibrate` (under construction)."""
+"""`cvrepair calibrate ARCHIVE... --radius 25 --out DIR`: calibration.json and Fig. 9-like figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
+
+from cvrepair_rs.commands._common import console, user_errors
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's command(s) to the CLI app."""
+
+    @app.command("calibrate")
+    def calibrate_cmd(
+        archives: list[Path] = typer.Argument(..., help="scan archives of the standard cylinder: one cross-section scan and the other mounts' scans"),
+        radius: float = typer.Option(25.0, "--radius", help="nominal radius of the standard cylinder, mm"),
+        out: Path = typer.Option(Path("."), "--out", help="output folder for calibration.json and the figures"),
+        fix_radius: bool = typer.Option(False, "--fix-radius", help="hold the radius at --radius instead of estimating it"),
+        require_alpha_rc: bool = typer.Option(False, "--require-alpha-rc", help="fail if alpha_rc is not observable (one station)"),
+        figures: bool = typer.Option(True, "--figures/--no-figures", help="write the PNG figures"),
+    ) -> None:
+        """Calibrate the stage misalignment (alpha_rc, d_rc, eccentricity) and every scanner mount
+        from scans of the standard cylinder; writes OUT/calibration.json (CONVENTIONS)."""
+        with user_errors():
+            from cvrepair_rs.archive import read_scan
+            from cvrepair_rs.calibrate import CalibrationParams, calibrate, write_calibration
+
+            scans = [read_scan(p) for p in archives]
+            params = CalibrationParams(fit_radius=not fix_radius, require_alpha_rc=require_alpha_rc)
+            cal = calibrate(scans, radius_mm=radius, params=params)
+            path = write_calibration(out / "calibration.json", cal)
+            console.print(f"wrote {path}", highlight=False)
+            if cal["alpha_rc_observable"]:
+                console.print(f"alpha_rc = {cal['alpha_rc_deg']:.4f} +- {cal['alpha_rc_deg_std']:.4f} deg, "
+                              f"d_rc = {cal['d_rc_mm']:.4f} +- {cal['d_rc_mm_std']:.4f} mm", highlight=False)
+            else:
+                console.print("single cross-section station: alpha_rc and d_rc not observable", highlight=False)
+            ecc = ", ".join(f"{e:.4f}" for e in cal["eccentricity_mm"])
+            console.print(f"eccentricity per station = [{ecc}] mm, radius = {cal['radius_mm']:.4f} +- {cal['radius_mm_std']:.4f} mm",
+                          highlight=False)
+            for name, c in cal["compensation"].items():
+                console.print(f"{name}: systematic radial deviation {c['before']['systematic_rms_mm']:.3f} -> "
+                              f"{c['after']['systematic_rms_mm']:.3f} mm ({100 * c['reduction']:.1f}% less)", highlight=False)
+            if figures:
+                from cvrepair_rs.calibration_figures import write_figures
+
+                for p in write_figures(scans, cal, out):
+                    console.print(f"wrote {p}", highlight=False)

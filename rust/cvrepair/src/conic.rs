@@ -396,10 +396,8 @@ fn lm_irls<const N: usize>(
                 params = trial;
                 res.copy_from_slice(&scratch);
                 lambda = (lambda * 0.3).max(1e-12);
-                improved = true;
-                if rel < 1e-12 {
-                    improved = false;
-                }
+                // Converged once a step no longer changes the parameters or the cost materially.
+                improved = rel >= 1e-12 && (nm.cost - cost) > 1e-10 * nm.cost;
                 break;
             }
             lambda *= 10.0;
@@ -462,7 +460,8 @@ fn finish<const N: usize>(
 
 fn circle_residuals(p: &SVector<f64, 3>, x: &[f64], y: &[f64], out: &mut [f64]) {
     for i in 0..x.len() {
-        out[i] = ((x[i] - p[0]).hypot(y[i] - p[1])) - p[2];
+        let (dx, dy) = (x[i] - p[0], y[i] - p[1]);
+        out[i] = (dx * dx + dy * dy).sqrt() - p[2];
     }
 }
 
@@ -472,7 +471,7 @@ fn circle_normal(p: &SVector<f64, 3>, x: &[f64], y: &[f64], w: &[f64]) -> Normal
     let mut cost = 0.0;
     for i in 0..x.len() {
         let (dx, dy) = (x[i] - p[0], y[i] - p[1]);
-        let rho = dx.hypot(dy).max(1e-300);
+        let rho = (dx * dx + dy * dy).sqrt().max(1e-300);
         let r = rho - p[2];
         let j = Vector3::new(-dx / rho, -dy / rho, -1.0);
         let wi = w[i];
@@ -618,24 +617,35 @@ fn wrap_half_pi(mut t: f64) -> f64 {
 }
 
 /// Foot of the perpendicular from local point (u, v) onto the axis-aligned ellipse (a, b):
-/// returns the ellipse parameter t.
+/// returns (cos t, sin t) of the ellipse parameter t. Newton's method on t, carried as a unit
+/// vector (rotations by the small Newton step) so no trigonometric call is needed.
 #[inline]
-fn ellipse_foot(u: f64, v: f64, a: f64, b: f64) -> f64 {
-    let mut t = (a * v).atan2(b * u);
-    for _ in 0..6 {
-        let (s, c) = t.sin_cos();
-        let g = (b * b - a * a) * s * c + u * a * s - v * b * c;
-        let dg = (b * b - a * a) * (c * c - s * s) + u * a * c + v * b * s;
+fn ellipse_foot(u: f64, v: f64, a: f64, b: f64) -> (f64, f64) {
+    let (mut c, mut s) = (b * u, a * v);
+    let n0 = (c * c + s * s).sqrt();
+    if n0 < 1e-300 {
+        return (1.0, 0.0);
+    }
+    c /= n0;
+    s /= n0;
+    let k = b * b - a * a;
+    for _ in 0..4 {
+        let g = k * s * c + u * a * s - v * b * c;
+        let dg = k * (c * c - s * s) + u * a * c + v * b * s;
         if dg.abs() < 1e-300 {
             break;
         }
-        let step = g / dg;
-        t -= step;
-        if step.abs() < 1e-13 {
+        let d = -g / dg;
+        let (sd, cd) = (d - d * d * d / 6.0, 1.0 - d * d / 2.0);
+        let (c2, s2) = (c * cd - s * sd, s * cd + c * sd);
+        let nn = (c2 * c2 + s2 * s2).sqrt();
+        c = c2 / nn;
+        s = s2 / nn;
+        if d.abs() < 1e-12 {
             break;
         }
     }
-    t
+    (c, s)
 }
 
 /// Signed orthogonal distance (positive outside) and its gradient w.r.t. (xc, yc, a, b, angle).
@@ -646,11 +656,10 @@ fn ellipse_residual(p: &SVector<f64, 5>, x: f64, y: f64) -> (f64, [f64; 5]) {
     let u = cphi * dx + sphi * dy;
     let v = -sphi * dx + cphi * dy;
     let (a, b) = (p[2], p[3]);
-    let t = ellipse_foot(u, v, a, b);
-    let (st, ct) = t.sin_cos();
+    let (ct, st) = ellipse_foot(u, v, a, b);
     let (fu, fv) = (a * ct, b * st);
     let (mut nu, mut nv) = (b * ct, a * st);
-    let nn = nu.hypot(nv).max(1e-300);
+    let nn = (nu * nu + nv * nv).sqrt().max(1e-300);
     nu /= nn;
     nv /= nn;
     let d = nu * (u - fu) + nv * (v - fv);
@@ -1048,5 +1057,55 @@ pub(crate) mod tests {
         }
         assert!(matches!(fit_circle(&[1.0, 2.0], &[1.0, 2.0], CircleMethod::Hyper, &FitOptions::default()), Err(Error::Calibration(_))));
         assert!(matches!(fit_circle(&[1.0, f64::NAN, 2.0, 3.0, 4.0], &[0.0; 5], CircleMethod::Hyper, &FitOptions::default()), Err(Error::Input(_))));
+    }
+}
+
+#[cfg(test)]
+mod timing_probe {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn probe() {
+        let mut rng = tests::Rng::new(1);
+        let n = 44;
+        let (mut x, mut y) = (vec![], vec![]);
+        for i in 0..n {
+            let t = 0.5 + 2.1 * i as f64 / (n - 1) as f64;
+            x.push(25.0 * t.cos() + 0.05 * rng.normal());
+            y.push(-20.0 + 25.0 * t.sin() + 0.05 * rng.normal());
+        }
+        for (name, opts) in [
+            ("direct", EllipseOptions { geometric: false, ..Default::default() }),
+            ("geo", EllipseOptions { geometric: true, ..Default::default() }),
+            ("fixed", EllipseOptions { geometric: true, fixed_minor: Some(25.0), ..Default::default() }),
+            ("fixed tukey", EllipseOptions { geometric: true, fixed_minor: Some(25.0), fit: FitOptions { robust: Robust::Tukey, max_iter: 30, min_points: 8 } }),
+        ] {
+            let t0 = std::time::Instant::now();
+            let mut f = None;
+            for _ in 0..200 {
+                f = Some(fit_ellipse(&x, &y, &opts));
+            }
+            eprintln!("{name}: {:?} per fit, {:?}", t0.elapsed() / 200, f.unwrap().map(|e| (e.semi_major, e.semi_minor)));
+        }
+        let (x5, y5, _) = tests_arc(500, &mut rng);
+        for m in [CircleMethod::Kasa, CircleMethod::Taubin, CircleMethod::Hyper, CircleMethod::Geometric] {
+            for robust in [Robust::None, Robust::Tukey] {
+                let opts = FitOptions { robust, ..Default::default() };
+                let t0 = std::time::Instant::now();
+                for _ in 0..2000 {
+                    std::hint::black_box(fit_circle(&x5, &y5, m, &opts).unwrap());
+                }
+                eprintln!("circle {m:?} {robust:?} 500 pts: {:?}", t0.elapsed() / 2000);
+            }
+        }
+    }
+    fn tests_arc(n: usize, rng: &mut tests::Rng) -> (Vec<f64>, Vec<f64>, ()) {
+        let (mut x, mut y) = (vec![], vec![]);
+        for i in 0..n {
+            let t = 0.5 + 2.1 * i as f64 / (n - 1) as f64;
+            x.push(25.0 * t.cos() + 0.05 * rng.normal());
+            y.push(25.0 * t.sin() + 0.05 * rng.normal());
+        }
+        (x, y, ())
     }
 }
