@@ -55,6 +55,9 @@ class CalibrationParams(BaseModel):
     min_revolution: float = Field(0.25, gt=0, le=1, description="fewest revolutions per station (0.25 = a quarter turn)")
     max_residual_mm: float = Field(0.5, gt=0, description="robust residual scale above which the surface is 'not a cylinder', mm")
     max_iter: int = Field(30, ge=1, le=500, description="joint Levenberg-Marquardt iterations")
+    tilt_prior_deg: float = Field(1.0, ge=0, description=(
+        "prior std of the cross-section laser's tilt about its nominal pose (the mount's tolerance), deg; 0 = none. "
+        "A cross-section sees the tilt only to second order, where it trades off against the radius"))
     roll_prior_deg: float = Field(0.5, gt=0, description=(
         "prior std of a non-cross-section scanner's roll about the rotation axis, deg: a longitudinal line sees that "
         "roll (and its offset normal to the laser plane) only to second order, so it is kept near nominal"))
@@ -463,8 +466,10 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     free_tr = [[False, True, True] for _ in range(K)]
     free_centre = [True, True, K >= 2, K >= 2]
     x, z, th, st = _grid(scan)
+    prior = np.zeros(3 + 3 * K + 5)
+    prior[1:3] = math.radians(params.tilt_prior_deg)
     fit = _native.fit_cylinder_joint(x, z, th, st, poses0, list(map(float, centre0)), float(r0), free_rot, free_tr,
-                                     free_centre, bool(params.fit_radius), params.robust, params.max_iter, 50)
+                                     free_centre, bool(params.fit_radius), params.robust, params.max_iter, 50, list(prior))
     if fit["sigma"] > params.max_residual_mm:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm of the cylinder fit exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not a cylinder")
@@ -479,10 +484,29 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     if abs(vals["radius_mm"] - radius_mm) > params.radius_tolerance_mm:
         raise CalibrationError(f"{label}: fitted radius {vals['radius_mm']:.3f} mm is far from the nominal {radius_mm} mm")
     held, free = _mount_dofs(free_rot, free_tr, K)
+    if params.tilt_prior_deg > 0:
+        free = [f + (f" (prior {params.tilt_prior_deg} deg about nominal)" if f.startswith("rotation") else "") for f in free]
     return fits, stations, paper, fit, vals, std, held, free
 
 
-def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float, params: CalibrationParams):
+def _other_mount_figures(fit: dict[str, Any], T_table_stage: np.ndarray, step: np.ndarray) -> dict[str, Any]:
+    """Figures of a non-cross-section mount from its joint fit perturbed by ``step``: the refined
+    ``T_table_laser``, the rotation axis in its laser frame and the axis's trace in the plane."""
+    P, _, _ = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
+    T_L_S = inv(P[0])
+    d = T_L_S[:3, 0]
+    o = P[0, :3, 3]
+    p = T_L_S[:3, :3] @ np.array([o[0], 0.0, 0.0]) + T_L_S[:3, 3]   # axis point nearest the laser origin
+    # Trace of the axis in the laser plane: direction angle in (x_L, z_L), height at x_L = 0.
+    t0 = -p[0] / d[0] if abs(d[0]) > 1e-9 else 0.0
+    q = p + t0 * d
+    return {"T_table_laser": np.einsum("ij,kjl->kil", T_table_stage, P), "axis_point_L": p, "axis_direction_L": d,
+            "trace_angle_deg": math.degrees(math.atan2(d[2], d[0])), "trace_height_mm": q[2], "normal_offset_mm": q[1],
+            "laser_tilt_deg": math.degrees(math.asin(min(1.0, abs(d[1])))), "yaw_deg": math.degrees(math.atan2(d[1], d[0]))}
+
+
+def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float,
+                           params: CalibrationParams, radius_std: float = 0.0):
     """Refine ``T_table_laser`` of a mount from its scan of the same cylinder (known from the
     cross-section): every pose DOF except the translation along the axis."""
     label = _scan_label(scan)
@@ -512,21 +536,19 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm against the calibrated cylinder exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not the standard cylinder")
 
-    def fun(step):
-        P, _, _ = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
-        T_L_S = inv(P[0])
-        d = T_L_S[:3, 0]
-        o = P[0, :3, 3]
-        p = T_L_S[:3, :3] @ np.array([o[0], 0.0, 0.0]) + T_L_S[:3, 3]   # axis point nearest the laser origin
-        # Trace of the axis in the laser plane: direction angle in (x_L, z_L), height at x_L = 0.
-        t0 = -p[0] / d[0] if abs(d[0]) > 1e-9 else 0.0
-        q = p + t0 * d
-        return {"T_table_laser": np.einsum("ij,kjl->kil", T_table_stage, P), "axis_point_L": p, "axis_direction_L": d,
-                "trace_angle_deg": math.degrees(math.atan2(d[2], d[0])), "trace_height_mm": q[2], "normal_offset_mm": q[1],
-                "laser_tilt_deg": math.degrees(math.asin(min(1.0, abs(d[1])))),
-                "yaw_deg": math.degrees(math.atan2(d[1], d[0]))}
+    def fun_for(f):
+        return lambda step: _other_mount_figures(f, T_table_stage, step)
 
+    fun = fun_for(fit)
     vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    if radius_std > 0:
+        # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
+        # moves the trace height one to one) by refitting at radius + 1 std.
+        fit2 = _native.fit_cylinder_joint(x, z, th, st, poses0, centre, float(radius + radius_std), free_rot, free_tr,
+                                          [False] * 4, False, params.robust, params.max_iter, 50, list(prior))
+        v2 = fun_for(fit2)(np.zeros(np.asarray(fit2["covariance"]).shape[0]))
+        for k in std:
+            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v2[k]) - np.asarray(vals[k])) ** 2)
     held, free = _mount_dofs(free_rot, free_tr, K)
     held.append("the cylinder (centre line and radius are taken from the cross-section calibration)")
     held.append(f"roll about the rotation axis: estimated with a prior of {params.roll_prior_deg} deg about nominal "
@@ -608,7 +630,8 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         }
     }
     for sc in others:
-        ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p)
+        ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p,
+                                                             float(std["radius_mm"]) if p.fit_radius else 0.0)
         mounts_out[sc.mount] = {
             "archive": str(sc.path) if sc.path else "", "kind": sc.kind,
             "T_table_laser": ov["T_table_laser"], "T_table_laser_std": os_["T_table_laser"],

@@ -306,6 +306,7 @@ fn fit_cylinder_joint<'py>(
     d.set_item("n_points", fit.n_points)?;
     d.set_item("n_inliers", fit.n_inliers)?;
     d.set_item("iterations", fit.iterations)?;
+    d.set_item("cost", fit.cost)?;
     d.set_item("profile_rms", fit.profile_rms.into_pyarray(py))?;
     Ok(d)
 }

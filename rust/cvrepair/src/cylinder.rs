@@ -155,6 +155,8 @@ pub struct JointFit {
     pub n_inliers: usize,
     /// LM iterations taken.
     pub iterations: usize,
+    /// Final robustly weighted sum of squared residuals (mm^2), priors excluded.
+    pub cost: f64,
     /// RMS residual of each profile's inliers (0 for a profile without valid points), mm.
     pub profile_rms: Vec<f64>,
 }
@@ -193,7 +195,7 @@ fn point_residual_3d(
     z: f64,
     centre: &[f64; 4],
     radius: f64,
-) -> (f64, SVector<f64, LOCAL>, f64) {
+) -> (f64, SVector<f64, LOCAL>, f64, f64, Vector3<f64>) {
     let p_s = st.r0 * x + st.r2 * z + st.t;
     let q = Vector3::new(p_s.x, ct * p_s.y + stt * p_s.z, -stt * p_s.y + ct * p_s.z);
     let w = q - Vector3::new(0.0, centre[0], centre[1]);
@@ -215,11 +217,12 @@ fn point_residual_3d(
     // tilting shrinks the noise (see module docs).
     let ny = n_s.dot(&st.r1);
     let g = (1.0 - ny * ny).max(1e-4).sqrt();
-    (rho - radius, j, g)
+    (rho - radius, j, g, ny, st.r1.cross(&n_s))
 }
 
-/// In-plane residual `f / g` and its Jacobian `J / g` (the derivative of `g`, which multiplies
-/// the residual itself, is left out: Gauss-Newton's usual small-residual approximation).
+/// In-plane residual `f / g` and its Jacobian, including the change of `g` with the pose
+/// rotation (without it the Gauss-Newton fixed point is not the minimum of the in-plane cost and
+/// a tilted cross-section laser comes out biased).
 #[inline]
 fn point_residual(
     st: &StationPrep,
@@ -230,8 +233,17 @@ fn point_residual(
     centre: &[f64; 4],
     radius: f64,
 ) -> (f64, SVector<f64, LOCAL>) {
-    let (f, j, g) = point_residual_3d(st, ct, stt, x, z, centre, radius);
-    (f / g, j / g)
+    let (f, mut j, g, ny, r1xn) = point_residual_3d(st, ct, stt, x, z, centre, radius);
+    // d(f/g) = f'/g - f g'/g^2 with g' = -ny ny'/g; ny = n_S . y_L changes with the pose rotation
+    // as ny'(omega) = (y_L x n_S) (the surface normal's own change is left out: second order).
+    let k = f * ny / (g * g * g);
+    for a in 0..3 {
+        j[a] = j[a] / g + k * r1xn[a];
+    }
+    for a in 3..LOCAL {
+        j[a] /= g;
+    }
+    (f / g, j)
 }
 
 fn validate(profiles: &Profiles<'_>, model: &CylinderModel) -> Result<()> {
@@ -572,6 +584,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
         n_points,
         n_inliers: n_in,
         iterations,
+        cost: wss,
         profile_rms,
     })
 }
@@ -764,16 +777,54 @@ mod jacobian_check {
         let (x, z, theta) = (4.0, -60.0, 0.7);
         let (stt, ct) = f64::sin_cos(theta);
         let st = prep(&model, &pivots);
-        let (r0, j, _) = point_residual_3d(&st[0], ct, stt, x, z, &model.centre, model.radius);
+        let (r0, j, _, _, _) = point_residual_3d(&st[0], ct, stt, x, z, &model.centre, model.radius);
         for k in 0..LOCAL {
             let mut step = DVector::<f64>::zeros(LOCAL);
             let h = 1e-6;
             step[k] = h;
             let m2 = apply_step(&model, &pivots, &step);
             let st2 = prep(&m2, &pivots);
-            let (r1, _, _) = point_residual_3d(&st2[0], ct, stt, x, z, &m2.centre, m2.radius);
+            let (r1, _, _, _, _) = point_residual_3d(&st2[0], ct, stt, x, z, &m2.centre, m2.radius);
             let fd = (r1 - r0) / h;
             assert!((fd - j[k]).abs() < 1e-4 * (1.0 + fd.abs()), "param {k}: fd {fd} analytic {}", j[k]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod in_plane_jacobian_check {
+    use super::*;
+
+    #[test]
+    fn in_plane_rotation_derivative_matches_finite_differences() {
+        let mut t = Matrix4::identity();
+        let r = Rotation3::from_euler_angles(0.05, -0.04, 0.03);
+        t.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        t[(0, 3)] = 50.0;
+        t[(2, 3)] = 20.0;
+        let model = CylinderModel { t_stage_laser: vec![t], centre: [0.3, -0.2, 0.001, -0.002], radius: 25.0 };
+        let pivots = [50.0];
+        let (x, theta) = (9.0, 0.7);
+        let (stt, ct) = f64::sin_cos(theta);
+        let st = prep(&model, &pivots);
+        // A point 0.3 mm off the surface: the g' term is proportional to the residual.
+        let mut z = 0.0;
+        for _ in 0..50 {
+            let (f, _) = point_residual(&st[0], ct, stt, x, z, &model.centre, model.radius);
+            z -= (f - 0.3) * 0.9;
+        }
+        let (f0, j) = point_residual(&st[0], ct, stt, x, z, &model.centre, model.radius);
+        assert!((f0 - 0.3).abs() < 1e-3, "{f0}");
+        // Tilts about y_S and z_S (the roll about x_S, held in practice, also turns the surface
+        // normal, which the approximation leaves out).
+        for k in 1..3 {
+            let mut step = DVector::<f64>::zeros(LOCAL);
+            let h = 1e-6;
+            step[k] = h;
+            let m2 = apply_step(&model, &pivots, &step);
+            let (f1, _) = point_residual(&prep(&m2, &pivots)[0], ct, stt, x, z, &m2.centre, m2.radius);
+            let fd = (f1 - f0) / h;
+            assert!((fd - j[k]).abs() < 0.03 * fd.abs() + 1e-4, "omega {k}: fd {fd} analytic {}", j[k]);
         }
     }
 }
