@@ -446,6 +446,22 @@ def _std_list(a: Any) -> Any:
     return np.asarray(a, dtype=np.float64).tolist()
 
 
+def _joint(x, z, th, st, poses, centre, radius, free_rot, free_tr, free_centre, free_radius, params, prior):
+    """The joint fit, coarse to fine: on scans of many profiles the iterations from the initial
+    guess run on every ``stride``-th profile, and the full data only polish the result (a few
+    iterations) and give the covariance."""
+    M = x.shape[0]
+    stride = max(1, M // 300)
+    args = (list(map(float, centre)), float(radius), free_rot, free_tr, free_centre, bool(free_radius), params.robust)
+    if stride > 1:
+        sub = slice(None, None, stride)
+        coarse = _native.fit_cylinder_joint(*(np.ascontiguousarray(a[sub]) for a in (x, z, th, st)), poses, *args,
+                                            params.max_iter, 50, list(prior))
+        poses = np.ascontiguousarray(coarse["T_stage_laser"])
+        args = (list(map(float, coarse["centre"])), float(coarse["radius"])) + args[2:]
+    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 6, 50, list(prior))
+
+
 def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationParams):
     label = _scan_label(scan)
     fits = profile_fits(scan, radius_mm, params)
@@ -468,8 +484,7 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     x, z, th, st = _grid(scan)
     prior = np.zeros(3 + 3 * K + 5)
     prior[1:3] = math.radians(params.tilt_prior_deg)
-    fit = _native.fit_cylinder_joint(x, z, th, st, poses0, list(map(float, centre0)), float(r0), free_rot, free_tr,
-                                     free_centre, bool(params.fit_radius), params.robust, params.max_iter, 50, list(prior))
+    fit = _joint(x, z, th, st, poses0, centre0, r0, free_rot, free_tr, free_centre, params.fit_radius, params, prior)
     if fit["sigma"] > params.max_residual_mm:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm of the cylinder fit exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not a cylinder")
@@ -530,8 +545,7 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
     x, z, th, st = _grid(scan)
     prior = np.zeros(3 + 3 * K + 5)
     prior[0] = math.radians(params.roll_prior_deg)
-    fit = _native.fit_cylinder_joint(x, z, th, st, poses0, centre, float(radius), free_rot, free_tr,
-                                     [False] * 4, False, params.robust, params.max_iter, 50, list(prior))
+    fit = _joint(x, z, th, st, poses0, centre, radius, free_rot, free_tr, [False] * 4, False, params, prior)
     if fit["sigma"] > params.max_residual_mm:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm against the calibrated cylinder exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not the standard cylinder")
@@ -544,8 +558,9 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
     if radius_std > 0:
         # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
         # moves the trace height one to one) by refitting at radius + 1 std.
-        fit2 = _native.fit_cylinder_joint(x, z, th, st, poses0, centre, float(radius + radius_std), free_rot, free_tr,
-                                          [False] * 4, False, params.robust, params.max_iter, 50, list(prior))
+        fit2 = _native.fit_cylinder_joint(x, z, th, st, np.ascontiguousarray(fit["T_stage_laser"]), centre,
+                                          float(radius + radius_std), free_rot, free_tr, [False] * 4, False, params.robust,
+                                          4, 50, list(prior))
         v2 = fun_for(fit2)(np.zeros(np.asarray(fit2["covariance"]).shape[0]))
         for k in std:
             std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v2[k]) - np.asarray(vals[k])) ** 2)

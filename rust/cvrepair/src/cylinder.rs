@@ -328,8 +328,17 @@ fn accumulate(
                     if w == 0.0 {
                         continue;
                     }
-                    block.0.ger(w, &jac, &jac, 1.0);
-                    block.1 += jac * (w * r);
+                    // Upper triangle only (the block is symmetric; mirrored once at the end).
+                    for a in 0..LOCAL {
+                        let wa = w * jac[a];
+                        if wa == 0.0 {
+                            continue;
+                        }
+                        for b in a..LOCAL {
+                            block.0[(a, b)] += wa * jac[b];
+                        }
+                        block.1[a] += wa * r;
+                    }
                     acc.cost += w * r * r;
                 }
                 acc
@@ -339,7 +348,15 @@ fn accumulate(
     let n = 3 + 3 * k + 5;
     let mut jtj = DMatrix::<f64>::zeros(n, n);
     let mut jtr = DVector::<f64>::zeros(n);
-    for (s, (b, g)) in acc.blocks.iter().enumerate() {
+    let mut blocks = acc.blocks;
+    for (b, _) in blocks.iter_mut() {
+        for a in 0..LOCAL {
+            for c in 0..a {
+                b[(a, c)] = b[(c, a)];
+            }
+        }
+    }
+    for (s, (b, g)) in blocks.iter().enumerate() {
         let idx: Vec<usize> = (0..3).chain(3 + 3 * s..6 + 3 * s).chain(3 + 3 * k..n).collect();
         for (a, &ia) in idx.iter().enumerate() {
             jtr[ia] += g[a];
@@ -370,11 +387,25 @@ fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> 
     out
 }
 
-/// Robust scale from a subsample (at most ~200k residuals) of the finite residuals.
-fn robust_scale(res: &[f64]) -> f64 {
-    let n_valid = res.iter().filter(|r| r.is_finite()).count();
-    let stride = (n_valid / 200_000).max(1);
-    let mut sample: Vec<f64> = res.iter().filter(|r| r.is_finite()).step_by(stride).map(|r| r.abs()).collect();
+/// Robust scale (1.4826 MAD) of the residuals of every `stride`-th profile, so that at most
+/// ~200k residuals are sorted whatever the scan size.
+fn robust_scale_sampled(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> f64 {
+    let n_valid_est = profiles.x.iter().step_by(97).filter(|v| v.is_finite()).count() * 97;
+    let stride = (n_valid_est / 200_000).max(1);
+    let st = prep(model, pivots);
+    let p = profiles.p;
+    let mut sample: Vec<f64> = (0..profiles.m)
+        .into_par_iter()
+        .step_by(stride)
+        .flat_map_iter(|i| {
+            let s = &st[profiles.station[i]];
+            let (stt, ct) = profiles.theta[i].sin_cos();
+            (i * p..(i + 1) * p).filter_map(move |j| {
+                let (x, z) = (profiles.x[j], profiles.z[j]);
+                (x.is_finite() && z.is_finite()).then(|| point_residual(s, ct, stt, x, z, &model.centre, model.radius).0.abs())
+            })
+        })
+        .collect();
     if sample.is_empty() {
         return 0.0;
     }
@@ -462,8 +493,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
     }
     let pivots: Vec<f64> = init.t_stage_laser.iter().map(|t| t[(0, 3)]).collect();
     let mut model = init.clone();
-    let mut res = residuals(profiles, &model, &pivots);
-    let mut scale = robust_scale(&res).max(1e-9);
+    let mut scale = robust_scale_sampled(profiles, &model, &pivots).max(1e-9);
     let mut lambda = 1e-4;
     let mut iterations = 0;
     let prior: Vec<f64> = (0..n_full)
@@ -516,7 +546,9 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             if trial_cost.is_finite() && trial_cost <= cost {
                 deviation += &step;
                 // Convergence on the predicted decrease relative to the cost.
-                small = (cost - trial_cost) <= 1e-10 * cost.max(1e-300);
+                // Converged when a step gains less than 1e-7 of the cost: the parameters then move
+                // by a small fraction of their standard deviations.
+                small = (cost - trial_cost) <= 1e-7 * cost.max(1e-300);
                 model = trial;
                 lambda = (lambda * 0.3).max(1e-10);
                 accepted = true;
@@ -524,12 +556,12 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             }
             lambda *= 10.0;
         }
-        res = residuals(profiles, &model, &pivots);
-        scale = robust_scale(&res).max(1e-9);
+        scale = robust_scale_sampled(profiles, &model, &pivots).max(1e-9);
         if !accepted || small {
             break;
         }
     }
+    let res = residuals(profiles, &model, &pivots);
     let (mut jtj, mut jtr_final, _) = accumulate(profiles, &model, &pivots, opts.robust, scale);
     add_prior(&mut jtj, &mut jtr_final, &deviation, scale);
     let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
