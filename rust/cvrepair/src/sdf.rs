@@ -1,1 +1,253 @@
-//! (module under construction)
+//! Signed distance of points to a triangle mesh.
+//!
+//! For a query point `p` the closest point `c` on the mesh is found with parry3d's BVH point
+//! projection. The unsigned distance is `|p - c|`. The sign says on which side of the surface `p`
+//! lies: **positive outside** the solid (excess material, to be milled away), **negative inside**
+//! (missing material, to be added). Units are those of the inputs (mm in cvrepair), in the mesh's
+//! own frame (the part frame P for a CAD model).
+//!
+//! ## Sign from pseudo-normals
+//! The sign of `(p - c) . n` is only meaningful with the right normal `n` at `c`. When `c` lies
+//! inside a face, `n` is that face's normal; when it lies on an edge or a vertex, a face normal can
+//! give the wrong answer (near a sharp convex edge the normal cone is wider than either face's
+//! half-space). Bærentzen and Aanæs (IEEE TVCG 2005) showed that the *angle-weighted pseudo-normal*
+//! at a vertex, and the mean of the two face normals at an edge, always give the right sign on a
+//! closed, consistently oriented 2-manifold. parry3d computes these pseudo-normals when the mesh is
+//! built with the `ORIENTED` flag (see [`crate::mesh::Mesh`]) and uses them in its projection.
+//!
+//! ## Open or inconsistent meshes
+//! On a mesh that is not closed (a CAD shell with a hole, a scanned patch) the sign is still right
+//! where the closest point is inside a face or on an interior edge/vertex of a consistently
+//! oriented region, but it is meaningless where the closest point lies on a *boundary* edge (the
+//! point is "beside" the surface, not in front of or behind it) or on a non-manifold /
+//! inconsistently wound edge. Such points are flagged `sign_reliable = false`; the caller warns
+//! and reports where. On a closed oriented mesh every sign is reliable.
+
+use std::collections::HashMap;
+
+use nalgebra::{Point3, Vector3};
+use parry3d_f64::query::PointQueryWithLocation;
+use parry3d_f64::shape::TrianglePointLocation;
+use rayon::prelude::*;
+
+use crate::error::{ensure_finite, Error, Result};
+use crate::mesh::Mesh;
+
+/// Per-point result of a signed-distance query, all in the mesh frame and units.
+#[derive(Debug, Clone)]
+pub struct SignedDistances {
+    /// Signed distance from each point to the surface: > 0 outside, < 0 inside.
+    pub distance: Vec<f64>,
+    /// Closest point on the surface for each query point.
+    pub closest: Vec<[f64; 3]>,
+    /// Unit outward normal of the surface at the closest point (the face normal, or the
+    /// pseudo-normal direction when the closest point is on an edge or vertex).
+    pub normal: Vec<[f64; 3]>,
+    /// Index of the triangle holding the closest point (parry's triangle order).
+    pub triangle: Vec<u32>,
+    /// False where the sign cannot be trusted (closest point on an open boundary edge or a
+    /// non-manifold / inconsistently oriented edge or vertex).
+    pub sign_reliable: Vec<bool>,
+}
+
+impl SignedDistances {
+    /// Number of points whose sign is unreliable.
+    pub fn num_unreliable(&self) -> usize {
+        self.sign_reliable.iter().filter(|r| !**r).count()
+    }
+}
+
+/// Which edges and vertices of a mesh carry unreliable signs: those on an edge that is not shared
+/// by exactly two consistently wound triangles.
+struct Trust {
+    bad_edges: std::collections::HashSet<(u32, u32)>,
+    bad_vertices: Vec<bool>,
+}
+
+impl Trust {
+    fn new(mesh: &Mesh) -> Self {
+        let indices = mesh.trimesh.indices();
+        let nv = mesh.trimesh.vertices().len();
+        if mesh.is_oriented() {
+            return Trust { bad_edges: Default::default(), bad_vertices: vec![false; nv] };
+        }
+        let mut directed: HashMap<(u32, u32), u32> = HashMap::with_capacity(indices.len() * 3);
+        for t in indices {
+            for k in 0..3 {
+                *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0) += 1;
+            }
+        }
+        let mut bad_edges = std::collections::HashSet::new();
+        let mut bad_vertices = vec![false; nv];
+        for (&(a, b), &n) in &directed {
+            if n != 1 || directed.get(&(b, a)) != Some(&1) {
+                bad_edges.insert((a.min(b), a.max(b)));
+                bad_vertices[a as usize] = true;
+                bad_vertices[b as usize] = true;
+            }
+        }
+        Trust { bad_edges, bad_vertices }
+    }
+
+    fn reliable(&self, tri: [u32; 3], loc: &TrianglePointLocation, have_pseudo_normals: bool) -> bool {
+        match *loc {
+            TrianglePointLocation::OnFace(..) | TrianglePointLocation::OnSolid => true,
+            // Without pseudo-normals an edge/vertex sign comes from one face normal only.
+            _ if !have_pseudo_normals => false,
+            TrianglePointLocation::OnEdge(i, _) => {
+                // parry's edge numbering: 0 = AB, 1 = BC, 2 = AC.
+                let (a, b) = match i {
+                    0 => (tri[0], tri[1]),
+                    1 => (tri[1], tri[2]),
+                    _ => (tri[0], tri[2]),
+                };
+                !self.bad_edges.contains(&(a.min(b), a.max(b)))
+            }
+            TrianglePointLocation::OnVertex(i) => !self.bad_vertices[tri[i as usize] as usize],
+        }
+    }
+}
+
+/// Check a flat (N*3) coordinate buffer: not empty, length a multiple of 3, all finite.
+pub(crate) fn check_points(points: &[f64], what: &str) -> Result<()> {
+    if points.is_empty() {
+        return Err(Error::input(format!("{what}: no points given; expected an (N, 3) array with N >= 1")));
+    }
+    if points.len() % 3 != 0 {
+        return Err(Error::input(format!("{what}: buffer length {} is not a multiple of 3", points.len())));
+    }
+    ensure_finite(points, what)
+}
+
+/// Signed distance of every point (flat row-major (N, 3) buffer, mesh frame and units) to
+/// `mesh`; positive outside. Runs in parallel (rayon).
+///
+/// Errors: empty or non-finite `points`.
+pub fn signed_distance(mesh: &Mesh, points: &[f64]) -> Result<SignedDistances> {
+    check_points(points, "signed_distance points")?;
+    let trust = Trust::new(mesh);
+    let tm = &mesh.trimesh;
+    let have_pseudo = tm.pseudo_normals_if_oriented().is_some();
+    let per_point: Vec<(f64, [f64; 3], [f64; 3], u32, bool)> = points
+        .par_chunks_exact(3)
+        .map(|q| {
+            let p = Point3::new(q[0], q[1], q[2]);
+            let (proj, (tri_id, loc)) = tm.project_local_point_and_get_location(&p, false);
+            let tri = tm.indices()[tri_id as usize];
+            let diff: Vector3<f64> = p - proj.point;
+            let dist = diff.norm();
+            let face_n = tm.triangle(tri_id).normal().map(|n| n.into_inner()).unwrap_or_else(Vector3::z);
+            let inside = if have_pseudo {
+                proj.is_inside
+            } else {
+                diff.dot(&face_n) < 0.0
+            };
+            // The surface normal at c: the unit direction to p when p is off the surface (it lies in
+            // the normal cone at c), oriented outward; the face normal when p is on the surface.
+            let normal = if dist > 1e-12 * (1.0 + p.coords.norm()) {
+                let d = diff / dist;
+                if inside { -d } else { d }
+            } else {
+                face_n
+            };
+            let reliable = trust.reliable(tri, &loc, have_pseudo);
+            let signed = if inside { -dist } else { dist };
+            (signed, [proj.point.x, proj.point.y, proj.point.z], [normal.x, normal.y, normal.z], tri_id, reliable)
+        })
+        .collect();
+    let n = per_point.len();
+    let mut out = SignedDistances {
+        distance: Vec::with_capacity(n),
+        closest: Vec::with_capacity(n),
+        normal: Vec::with_capacity(n),
+        triangle: Vec::with_capacity(n),
+        sign_reliable: Vec::with_capacity(n),
+    };
+    for (d, c, nrm, t, r) in per_point {
+        out.distance.push(d);
+        out.closest.push(c);
+        out.normal.push(nrm);
+        out.triangle.push(t);
+        out.sign_reliable.push(r);
+    }
+    Ok(out)
+}
+
+/// Closest point on `mesh` to `p` within `max_dist`, with the unit face normal of the triangle
+/// holding it (the plane used by point-to-plane ICP against a mesh). `None` beyond `max_dist`.
+pub fn closest_point_with_normal(mesh: &Mesh, p: &Point3<f64>, max_dist: f64) -> Option<(Point3<f64>, Vector3<f64>)> {
+    let tm = &mesh.trimesh;
+    let (proj, (tri_id, _loc)) = tm.project_local_point_and_get_location_with_max_dist(p, false, max_dist)?;
+    let n = tm.triangle(tri_id).normal()?.into_inner();
+    Some((proj.point, n))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Axis-aligned box [0,a]x[0,b]x[0,c], outward-wound.
+    fn boxmesh(a: f64, b: f64, c: f64) -> Mesh {
+        let v = vec![
+            [0.0, 0.0, 0.0], [a, 0.0, 0.0], [a, b, 0.0], [0.0, b, 0.0],
+            [0.0, 0.0, c], [a, 0.0, c], [a, b, c], [0.0, b, c],
+        ];
+        let f = vec![
+            [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+            [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
+        ];
+        Mesh::new(&v, &f).unwrap()
+    }
+
+    /// Exact signed distance to the box [0,a]x[0,b]x[0,c].
+    fn box_sdf(p: [f64; 3], s: [f64; 3]) -> f64 {
+        let q: Vec<f64> = (0..3).map(|i| (p[i] - s[i] / 2.0).abs() - s[i] / 2.0).collect();
+        let outside = q.iter().map(|v| v.max(0.0).powi(2)).sum::<f64>().sqrt();
+        let inside = q.iter().cloned().fold(f64::MIN, f64::max).min(0.0);
+        outside + inside
+    }
+
+    #[test]
+    fn box_distances_match_the_analytic_sdf_including_edges_and_corners() {
+        let s = [2.0, 3.0, 5.0];
+        let m = boxmesh(s[0], s[1], s[2]);
+        assert!(m.is_oriented());
+        // Points in a grid around the box: inside, face regions, edge regions, corner regions.
+        let mut pts = Vec::new();
+        for i in 0..9 {
+            for j in 0..9 {
+                for k in 0..9 {
+                    pts.extend_from_slice(&[-1.3 + 0.57 * i as f64, -1.1 + 0.66 * j as f64, -1.7 + 1.05 * k as f64]);
+                }
+            }
+        }
+        let r = signed_distance(&m, &pts).unwrap();
+        assert_eq!(r.num_unreliable(), 0);
+        for (i, q) in pts.chunks(3).enumerate() {
+            let want = box_sdf([q[0], q[1], q[2]], s);
+            assert!((r.distance[i] - want).abs() < 1e-9, "point {q:?}: got {} want {want}", r.distance[i]);
+        }
+    }
+
+    #[test]
+    fn open_mesh_flags_points_beside_its_boundary() {
+        // A single square (z = 0, normal +z), open at all four edges.
+        let v = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]];
+        let f = vec![[0, 1, 2], [0, 2, 3]];
+        let m = Mesh::new(&v, &f).unwrap();
+        assert!(!m.is_oriented());
+        let pts = [0.3, 0.4, 0.2, 0.6, 0.5, -0.1, 2.0, 0.5, 0.3];
+        let r = signed_distance(&m, &pts).unwrap();
+        assert!((r.distance[0] - 0.2).abs() < 1e-12 && r.sign_reliable[0]);
+        assert!((r.distance[1] + 0.1).abs() < 1e-12 && r.sign_reliable[1]);
+        assert!(!r.sign_reliable[2], "a point beyond the open edge has no meaningful side");
+        assert!((r.distance[2].abs() - (1.0f64 + 0.09).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_points_are_refused() {
+        let m = boxmesh(1.0, 1.0, 1.0);
+        assert!(signed_distance(&m, &[]).unwrap_err().to_string().contains("no points"));
+        assert!(signed_distance(&m, &[0.0, f64::NAN, 0.0]).unwrap_err().to_string().contains("not finite"));
+    }
+}

@@ -1,0 +1,161 @@
+//! Correspondence search: what ICP registers *to*.
+//!
+//! A [`Target`] answers "closest target point to `q` within `max_dist`", with the target's unit
+//! surface normal there when it has one. Two implementations, swappable behind the trait:
+//! - [`CloudTarget`]: a point cloud in a k-d tree ([`crate::knn::KdTree`], built once) with PCA
+//!   normals estimated once at construction;
+//! - [`MeshTarget`]: a triangle mesh; the closest point on the triangles comes from parry3d's BVH
+//!   (exact point-to-mesh distance, no sampling), and the normal is the face normal there.
+//!
+//! Coordinates are the target's own frame and units.
+
+use nalgebra::{Point3, Vector3};
+
+use crate::error::{Error, Result};
+use crate::knn::KdTree;
+use crate::mesh::Mesh;
+
+use super::prep;
+
+/// One correspondence: the closest target point, its normal (if the target has normals) and the
+/// Euclidean distance to the query.
+#[derive(Debug, Clone, Copy)]
+pub struct Match {
+    pub point: Vector3<f64>,
+    pub normal: Option<Vector3<f64>>,
+    pub distance: f64,
+}
+
+/// A registration target (shared read-only across threads).
+pub trait Target: Sync {
+    /// Closest target point to `q` within `max_dist` (target frame and units), or `None`.
+    fn closest(&self, q: &Vector3<f64>, max_dist: f64) -> Option<Match>;
+    /// Whether [`Match::normal`] is always present (needed by point-to-plane).
+    fn has_normals(&self) -> bool;
+    /// Diagonal of the target's axis-aligned bounding box, for unit checks and defaults.
+    fn extent(&self) -> f64;
+}
+
+/// Diagonal of the bounding box of `points`.
+pub fn bbox_diagonal(points: &[[f64; 3]]) -> f64 {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt()
+}
+
+/// A point-cloud target: k-d tree plus per-point normals.
+pub struct CloudTarget {
+    tree: KdTree,
+    normals: Option<Vec<[f64; 3]>>,
+    extent: f64,
+}
+
+impl CloudTarget {
+    /// Build the target from points and optional normals (one per point, any sign). With
+    /// `normals = None` and `estimate_normals_k > 0`, normals are estimated by PCA over that many
+    /// neighbours. Errors: empty or non-finite points, mismatched normal count, zero-length
+    /// normals.
+    pub fn new(points: &[[f64; 3]], normals: Option<Vec<[f64; 3]>>, estimate_normals_k: usize) -> Result<Self> {
+        if points.len() < 3 {
+            return Err(Error::input(format!(
+                "target cloud has {} point(s); expected at least 3 finite points",
+                points.len()
+            )));
+        }
+        let tree = KdTree::new(points)?;
+        let normals = match normals {
+            Some(n) => {
+                if n.len() != points.len() {
+                    return Err(Error::input(format!(
+                        "target normals: {} given for {} points; expected one per point",
+                        n.len(),
+                        points.len()
+                    )));
+                }
+                let mut out = Vec::with_capacity(n.len());
+                for (i, v) in n.iter().enumerate() {
+                    let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    if !(len.is_finite() && len > 0.0) {
+                        return Err(Error::input(format!(
+                            "target normal {i} = {v:?} is zero or not finite; expected a unit vector"
+                        )));
+                    }
+                    out.push([v[0] / len, v[1] / len, v[2] / len]);
+                }
+                Some(out)
+            }
+            None if estimate_normals_k > 0 => Some(prep::pca_normals(&tree, estimate_normals_k)?),
+            None => None,
+        };
+        let extent = bbox_diagonal(points);
+        Ok(CloudTarget { tree, normals, extent })
+    }
+
+    /// The k-d tree over the target points.
+    pub fn tree(&self) -> &KdTree {
+        &self.tree
+    }
+
+    /// The target normals, if any.
+    pub fn normals(&self) -> Option<&[[f64; 3]]> {
+        self.normals.as_deref()
+    }
+}
+
+impl Target for CloudTarget {
+    fn closest(&self, q: &Vector3<f64>, max_dist: f64) -> Option<Match> {
+        let (i, d) = self.tree.nearest(&[q.x, q.y, q.z]);
+        if d > max_dist {
+            return None;
+        }
+        let point = Vector3::from(self.tree.points()[i]);
+        let normal = self.normals.as_ref().map(|n| Vector3::from(n[i]));
+        Some(Match { point, normal, distance: d })
+    }
+
+    fn has_normals(&self) -> bool {
+        self.normals.is_some()
+    }
+
+    fn extent(&self) -> f64 {
+        self.extent
+    }
+}
+
+/// A triangle-mesh target: exact closest point on the triangles (parry3d BVH).
+pub struct MeshTarget<'a> {
+    mesh: &'a Mesh,
+    extent: f64,
+}
+
+impl<'a> MeshTarget<'a> {
+    /// Wrap a validated mesh (its frame and units are the target's).
+    pub fn new(mesh: &'a Mesh) -> Self {
+        let extent = bbox_diagonal(
+            &mesh.trimesh.vertices().iter().map(|v| [v.x, v.y, v.z]).collect::<Vec<_>>(),
+        );
+        MeshTarget { mesh, extent }
+    }
+}
+
+impl Target for MeshTarget<'_> {
+    fn closest(&self, q: &Vector3<f64>, max_dist: f64) -> Option<Match> {
+        let p = Point3::from(*q);
+        let (c, n) = crate::sdf::closest_point_with_normal(self.mesh, &p, max_dist)?;
+        Some(Match { point: c.coords, normal: Some(n), distance: (p - c).norm() })
+    }
+
+    fn has_normals(&self) -> bool {
+        true
+    }
+
+    fn extent(&self) -> f64 {
+        self.extent
+    }
+}
