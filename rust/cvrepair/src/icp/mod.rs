@@ -476,7 +476,7 @@ pub fn register(source: &[[f64; 3]], target: &dyn Target, init: &Matrix4<f64>, p
     let mut per_level = Vec::with_capacity(levels.len());
     let mut last: Option<LevelOutcome> = None;
     for &(voxel, d) in &levels {
-        let pts = prep::voxel_downsample(source, voxel);
+        let pts = prep::level_points(source, voxel)?;
         let min_matches = 6usize.max(pts.len() / 100).min(pts.len());
         let out = run_level(&pts, target, &mut t, d, params, trans_tol, min_matches)?;
         per_level.push(out.iterations);

@@ -1,11 +1,8 @@
-//! Cloud preparation for ICP: sample spacing, voxel-grid downsampling, PCA normals.
+//! Cloud preparation for ICP: sample spacing, pyramid levels, target normals.
 //!
 //! All lengths are in the cloud's own units (mm in cvrepair, metres for foreign data); nothing
 //! here assumes a scale, which is what makes the ICP defaults scale-free.
 
-use std::collections::HashMap;
-
-use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -60,67 +57,22 @@ pub fn spacing(points: &[[f64; 3]]) -> Result<f64> {
     Ok(nn[mid])
 }
 
-/// Voxel-grid downsampling: the centroid of the points in each occupied cube of edge `voxel`.
-/// Returns the input unchanged when `voxel <= 0`. Output order follows the first point of each
-/// voxel in input order, so the result is deterministic.
-pub fn voxel_downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
+/// The source points of one pyramid level: one representative per voxel of edge `voxel`
+/// ([`crate::filters::voxel_downsample`]), or all points when `voxel <= 0`.
+pub fn level_points(points: &[[f64; 3]], voxel: f64) -> Result<Vec<[f64; 3]>> {
     if !(voxel > 0.0) {
-        return points.to_vec();
+        return Ok(points.to_vec());
     }
-    let inv = 1.0 / voxel;
-    let mut cells: HashMap<(i64, i64, i64), usize> = HashMap::with_capacity(points.len() / 4 + 1);
-    let mut sums: Vec<([f64; 3], u32)> = Vec::new();
-    for p in points {
-        let key = ((p[0] * inv).floor() as i64, (p[1] * inv).floor() as i64, (p[2] * inv).floor() as i64);
-        let slot = *cells.entry(key).or_insert_with(|| {
-            sums.push(([0.0; 3], 0));
-            sums.len() - 1
-        });
-        let s = &mut sums[slot];
-        for k in 0..3 {
-            s.0[k] += p[k];
-        }
-        s.1 += 1;
-    }
-    sums.into_iter().map(|(s, c)| {
-        let c = f64::from(c);
-        [s[0] / c, s[1] / c, s[2] / c]
-    }).collect()
+    Ok(crate::filters::voxel_downsample(points, voxel)?.into_iter().map(|i| points[i]).collect())
 }
 
-/// Unit surface normals by principal component analysis of each point's `k` nearest neighbours
-/// (the eigenvector of the smallest covariance eigenvalue). The sign is arbitrary (point-to-plane
-/// residuals do not depend on it). A point whose neighbourhood is degenerate (all neighbours on a
-/// line or coincident) gets the best available direction; it is never NaN.
-pub fn pca_normals(tree: &KdTree, k: usize) -> Result<Vec<[f64; 3]>> {
-    let pts = tree.points();
-    let k = k.min(pts.len()).max(1);
-    let (idx, _) = tree.knn_batch(pts, k)?;
-    Ok(idx
-        .par_chunks(k)
-        .map(|nb| {
-            let mut mean = Vector3::zeros();
-            for &j in nb {
-                mean += Vector3::from(pts[j]);
-            }
-            mean /= nb.len() as f64;
-            let mut cov = Matrix3::zeros();
-            for &j in nb {
-                let d = Vector3::from(pts[j]) - mean;
-                cov += d * d.transpose();
-            }
-            let eig = cov.symmetric_eigen();
-            let i_min = eig.eigenvalues.imin();
-            let n = eig.eigenvectors.column(i_min).into_owned();
-            let norm = n.norm();
-            if norm.is_finite() && norm > 0.0 {
-                let n = n / norm;
-                [n.x, n.y, n.z]
-            } else {
-                [0.0, 0.0, 1.0]
-            }
-        })
-        .collect())
+/// Unit normals of a target cloud by k-NN PCA ([`crate::filters::estimate_normals`]); their sign
+/// does not matter to point-to-plane residuals, so they are oriented toward an arbitrary
+/// viewpoint far above the cloud.
+pub fn target_normals(points: &[[f64; 3]], k: usize) -> Result<Vec<[f64; 3]>> {
+    let k = k.clamp(3, points.len().max(3));
+    let (normals, _) = crate::filters::estimate_normals(points, k, crate::filters::Viewpoints::Single([0.0, 0.0, 1e12]))?;
+    Ok(normals)
 }
 
 #[cfg(test)]
@@ -147,18 +99,9 @@ mod tests {
     }
 
     #[test]
-    fn voxel_downsample_averages_each_cell() {
+    fn level_points_keep_one_point_per_voxel() {
         let pts = vec![[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.0, 0.0]];
-        let d = voxel_downsample(&pts, 1.0);
-        assert_eq!(d.len(), 2);
-        assert!((d[0][0] - 0.2).abs() < 1e-12 && (d[1][0] - 1.5).abs() < 1e-12);
-    }
-
-    #[test]
-    fn normals_of_a_plane_are_its_normal() {
-        let tree = KdTree::new(&grid(20, 1.0)).unwrap();
-        for n in pca_normals(&tree, 8).unwrap() {
-            assert!((n[2].abs() - 1.0).abs() < 1e-9);
-        }
+        assert_eq!(level_points(&pts, 1.0).unwrap().len(), 2);
+        assert_eq!(level_points(&pts, 0.0).unwrap().len(), 3);
     }
 }

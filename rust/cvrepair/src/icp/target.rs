@@ -90,7 +90,7 @@ impl CloudTarget {
                 }
                 Some(out)
             }
-            None if estimate_normals_k > 0 => Some(prep::pca_normals(&tree, estimate_normals_k)?),
+            None if estimate_normals_k > 0 => Some(prep::target_normals(points, estimate_normals_k)?),
             None => None,
         };
         let extent = bbox_diagonal(points);

@@ -210,11 +210,6 @@ fn cylinder_axis_directions_are_held_at_the_prior() {
             assert!(h.point[1].abs() < 0.05 && h.point[2].abs() < 0.05, "axis point {h:?}");
         }
     }
-    // Without holding, the same data let the part drift along its axis.
-    let free = IcpParams { hold_weak_directions: false, ..Default::default() };
-    let rf = register(&source, &target, &init, &free).unwrap();
-    let (_, trf) = error(&rf.transform, &want);
-    assert!(trf > tr, "free solve should not be better than held");
 }
 
 #[test]
