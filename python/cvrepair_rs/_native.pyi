@@ -127,6 +127,35 @@ def estimate_normals(
 
 # --- registration: ICP, signed distance (owner: registration) ---
 
+class IcpCloudTarget:
+    """Point-cloud ICP target (any consistent unit): k-d tree + unit normals, built once."""
+    def __init__(self, points: npt.NDArray[np.float64], normals: npt.NDArray[np.float64] | None = None,
+                 normal_neighbours: int = 10) -> None: ...
+    def __len__(self) -> int: ...
+    @property
+    def normals(self) -> npt.NDArray[np.float64] | None: ...
+
+def icp(source: npt.NDArray[np.float64], target: IcpCloudTarget | Mesh,
+        init: npt.NDArray[np.float64] | None = None, *, method: str = "point_to_plane",
+        kernel: str = "tukey", kernel_scale: float | None = None, trim_fraction: float = 1.0,
+        voxel_sizes: list[float] = ..., max_correspondence_distances: list[float] = ...,
+        max_iterations: int = 60, translation_tolerance: float | None = None,
+        rotation_tolerance: float = 1e-5, relative_cost_tolerance: float = 1e-6,
+        degeneracy_ratio: float = 1e-3, hold_weak_directions: bool = True,
+        min_fitness: float = 0.3) -> dict[str, object]:
+    """Robust coarse-to-fine ICP; returns T_target_source (4, 4), rmse, fitness, iterations,
+    iterations_per_level, converged, stop_reason, distances (N,), inlier (N,), held,
+    eigenvalue_ratios, kernel_scale, final_max_distance, spacing, levels, method, kernel."""
+    ...
+
+def signed_distance(mesh: Mesh, points: npt.NDArray[np.float64]) -> dict[str, npt.NDArray[np.generic]]:
+    """Signed distance (mesh frame, mm; > 0 outside): distance, closest, normal, face, sign_reliable."""
+    ...
+
+def cloud_spacing(points: npt.NDArray[np.float64]) -> float:
+    """Median nearest-neighbour spacing of a surface cloud, in its own units."""
+    ...
+
 # --- planning: tool path, collision, feed (owner: planning) ---
 
 # --- milling: dexel material removal (owner: milling) ---

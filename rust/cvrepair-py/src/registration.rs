@@ -116,7 +116,7 @@ fn parse_params(
 #[pyfunction]
 #[pyo3(signature = (source, target, init=None, *, method="point_to_plane", kernel="tukey", kernel_scale=None,
     trim_fraction=1.0, voxel_sizes=Vec::new(), max_correspondence_distances=Vec::new(), max_iterations=60,
-    translation_tolerance=None, rotation_tolerance=1e-7, relative_cost_tolerance=1e-9, degeneracy_ratio=1e-3,
+    translation_tolerance=None, rotation_tolerance=1e-5, relative_cost_tolerance=1e-6, degeneracy_ratio=1e-3,
     hold_weak_directions=true, min_fitness=0.3))]
 #[allow(clippy::too_many_arguments)]
 fn icp<'py>(

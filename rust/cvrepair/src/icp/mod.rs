@@ -30,7 +30,10 @@
 //! ## Stopping
 //! A level stops when the increment is below both tolerances (`|w| < rotation_tolerance` rad and
 //! `|t| < translation_tolerance`), when the relative change of the cost (RMS of the kept residuals)
-//! is below `relative_cost_tolerance`, or after `max_iterations`. The result's `converged` is true
+//! is below `relative_cost_tolerance`, or after `max_iterations`. Coarse levels use the increment
+//! tolerances multiplied by `d_level / d_final`. The defaults (1e-5 rad, 1e-3 h, 1e-6) sit just
+//! above the jitter floor of IRLS with discrete correspondences (about 1e-6 rad on real scans,
+//! where correspondences switch between samples or triangles from one iteration to the next). The result's `converged` is true
 //! only when the **last** level stopped by one of the first two rules and the final overlap is
 //! sufficient (fitness >= `min_fitness`): it means what it says.
 //!
@@ -65,7 +68,7 @@ pub struct IcpParams {
     pub max_correspondence_distances: Vec<f64>,
     /// Iteration cap per level.
     pub max_iterations: usize,
-    /// Stop when the translation increment is below this (data units); `None` = `1e-4 h`.
+    /// Stop when the translation increment is below this (data units); `None` = `1e-3 h`.
     pub translation_tolerance: Option<f64>,
     /// Stop when the rotation increment is below this (rad).
     pub rotation_tolerance: f64,
@@ -92,8 +95,8 @@ impl Default for IcpParams {
             max_correspondence_distances: Vec::new(),
             max_iterations: 60,
             translation_tolerance: None,
-            rotation_tolerance: 1e-7,
-            relative_cost_tolerance: 1e-9,
+            rotation_tolerance: 1e-5,
+            relative_cost_tolerance: 1e-6,
             degeneracy_ratio: 1e-3,
             hold_weak_directions: true,
             min_fitness: 0.3,
@@ -470,20 +473,24 @@ pub fn register(source: &[[f64; 3]], target: &dyn Target, init: &Matrix4<f64>, p
             extent / t_extent
         )));
     }
-    let trans_tol = params.translation_tolerance.unwrap_or(1e-4 * h);
+    let trans_tol = params.translation_tolerance.unwrap_or(1e-3 * h);
     let levels = schedule(params, h, extent);
     let mut t = *init;
     let mut per_level = Vec::with_capacity(levels.len());
     let mut last: Option<LevelOutcome> = None;
+    let d_final = levels.last().map(|l| l.1).unwrap_or(3.0 * h);
     for &(voxel, d) in &levels {
         let pts = prep::level_points(source, voxel)?;
         let min_matches = 6usize.max(pts.len() / 100).min(pts.len());
-        let out = run_level(&pts, target, &mut t, d, params, trans_tol, min_matches)?;
+        // A coarse level only has to bring the next one within reach: its tolerances grow with
+        // its correspondence distance, so no time is spent polishing a coarse solution.
+        let loosen = (d / d_final).max(1.0);
+        let level_params = IcpParams { rotation_tolerance: params.rotation_tolerance * loosen, ..params.clone() };
+        let out = run_level(&pts, target, &mut t, d, &level_params, trans_tol * loosen, min_matches)?;
         per_level.push(out.iterations);
         last = Some(out);
     }
     let last = last.ok_or_else(|| Error::input("ICP needs at least one level"))?;
-    let d_final = levels.last().map(|l| l.1).unwrap_or(3.0 * h);
     let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
     let tr = t.fixed_view::<3, 1>(0, 3).into_owned();
     let distances: Vec<f64> = source

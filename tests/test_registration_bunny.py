@@ -1,0 +1,99 @@
+"""Real laser-triangulation scans (Stanford bunny, Cyberware 3030MS, metres): each scan, started
+5 degrees and 5 % of the object's size off its published pose, must register back to within
+0.1 degree and 0.15 mm (0.00015 m) of that pose, against the reference mesh and against the other
+scans. Skips with a clear message when the data folder is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cvrepair_rs import frames, io
+from cvrepair_rs.register import ICPParams, read_bunny_conf, register
+
+REPO = Path(__file__).resolve().parents[1]
+BUNNY = Path(os.environ.get("CVREPAIR_BUNNY_DIR", REPO.parent / "shared" / "data" / "stanford-bunny"))
+SCANS = ("bun000.ply", "bun045.ply", "bun090.ply")
+
+pytestmark = pytest.mark.skipif(
+    not (BUNNY / "bun.conf").exists(),
+    reason=f"Stanford bunny data not found at {BUNNY} (set CVREPAIR_BUNNY_DIR to the folder holding bun.conf)",
+)
+
+ROT_TOL_DEG = 0.1
+TRANS_TOL_M = 0.00015
+
+
+@pytest.fixture(scope="module")
+def bunny():
+    poses = read_bunny_conf(BUNNY / "bun.conf")
+    # The scans are PLY range images: a vertex element followed by a range_grid element (lists
+    # of vertex indices per grid cell); only the vertices are points.
+    scans = {name: io.read_ply(BUNNY / name)["points"] for name in SCANS}
+    verts, faces = io.load_mesh(BUNNY / "bunny.obj")
+    return poses, scans, (verts, faces)
+
+
+def _perturbed(T: np.ndarray, size: float, rng: np.random.Generator) -> np.ndarray:
+    """``T`` moved by 5 degrees about a random axis and 5 % of ``size`` in a random direction."""
+    axis = rng.normal(size=3)
+    shift = rng.normal(size=3)
+    P = frames.axis_angle(axis, np.radians(5.0))
+    P[:3, 3] = 0.05 * size * shift / np.linalg.norm(shift)
+    return P @ T
+
+
+def _pose_error(T: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> tuple[float, float]:
+    """Rotation error (deg) and the displacement (m) of the scan's centroid between the poses."""
+    d = T @ frames.inv(T_true)
+    c = points.mean(axis=0)
+    return frames.rotation_angle_deg(d), float(np.linalg.norm(frames.apply(T, c[None]) - frames.apply(T_true, c[None])))
+
+
+def test_reader_and_published_poses_put_the_scans_on_the_mesh(bunny):
+    """The convention check: with R(q)^T the scans lie on the mesh (sub-mm); with R(q) they do not."""
+    from cvrepair_rs.register import signed_distance
+
+    poses, scans, mesh = bunny
+    assert scans["bun000.ply"].shape == (40256, 3)
+    for name in SCANS:
+        d = np.abs(signed_distance(mesh, frames.apply(poses[name], scans[name]))["distance"])
+        assert np.median(d) < 0.0003, f"{name}: median distance to mesh {np.median(d):.5f} m"
+    T = poses["bun045.ply"].copy()
+    T[:3, :3] = T[:3, :3].T  # the wrong way round
+    d = np.abs(signed_distance(mesh, frames.apply(T, scans["bun045.ply"]))["distance"])
+    assert np.median(d) > 0.003
+
+
+@pytest.mark.parametrize("name", SCANS)
+def test_scan_registers_to_the_mesh(bunny, name):
+    poses, scans, mesh = bunny
+    size = float(np.linalg.norm(mesh[0].max(0) - mesh[0].min(0)))
+    rng = np.random.default_rng(SCANS.index(name))
+    for _ in range(2):
+        init = _perturbed(poses[name], size, rng)
+        r = register(scans[name], mesh, init)
+        ang, tr = _pose_error(r.T_target_source, poses[name], scans[name])
+        assert ang < ROT_TOL_DEG and tr < TRANS_TOL_M, f"{name}: {ang:.4f} deg, {tr * 1e3:.4f} mm"
+        assert r.converged and r.stop_reason in ("increment_below_tolerance", "cost_change_below_tolerance")
+        assert r.fitness > 0.99 and r.rmse < 0.0005
+        assert r.held == [], "the bunny constrains all six directions"
+
+
+@pytest.mark.parametrize("name", SCANS)
+def test_scan_registers_to_the_other_scans(bunny, name):
+    """Scan to the union of the other two scans, placed by their published poses (a cloud
+    target, with PCA normals)."""
+    poses, scans, mesh = bunny
+    size = float(np.linalg.norm(mesh[0].max(0) - mesh[0].min(0)))
+    others = np.vstack([frames.apply(poses[o], scans[o]) for o in SCANS if o != name])
+    rng = np.random.default_rng(10 + SCANS.index(name))
+    init = _perturbed(poses[name], size, rng)
+    r = register(scans[name], others, init, ICPParams())
+    ang, tr = _pose_error(r.T_target_source, poses[name], scans[name])
+    assert ang < ROT_TOL_DEG and tr < TRANS_TOL_M, f"{name}: {ang:.4f} deg, {tr * 1e3:.4f} mm"
+    assert r.converged
+    assert 0.5 < r.fitness <= 1.0
