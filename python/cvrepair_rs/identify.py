@@ -1,0 +1,511 @@
+"""Defect identification (the paper's O.3): register the scan to the CAD model, measure the signed
+deviation of every point, and segment excess / missing material into defects.
+
+Pipeline (frames per CONVENTIONS; lengths mm, angles rad):
+
+1. **Reconstruct** the archive into the *prior* part frame P' with the calibrated scanner and
+   stage poses and the prior mounting ``T_stage_part0`` (from a mounting file, the calibration or
+   the archive's nominal), spike filter on.
+2. **Register** P' to the CAD frame P by robust point-to-mesh ICP (:mod:`cvrepair_rs.register`):
+   ``T_P_P'``. A turned part cannot show its rotation about, or its position along, its own axis;
+   those directions are detected from the normal equations and *held at the prior*, and reported.
+   The refined mounting is ``T_stage_part0 = T_stage_part0_prior @ inv(T_P_P')``.
+3. **Signed deviation** of every point to the CAD surface (Rust, parry3d, sign from pseudo-normals;
+   positive = excess material outside the nominal surface).
+4. **Segment** on the unwrapped surface of the turned part (+x_P is its centre line): every point
+   whose closest CAD point lies on the lateral surface is binned on a (theta, x) grid of cell
+   ``grid_mm`` (default: twice the scan's spacing). The per-cell mean deviation is smoothed by a
+   normalised Gaussian (periodic in theta); its robust noise ``sigma_map`` (1.4826 MAD over the
+   part) sets the thresholds. A defect is a connected region (8-neighbour, periodic in theta) of
+   cells beyond ``grow_k_sigma * sigma_map`` of one sign that contains at least one cell beyond
+   ``k_sigma * sigma_map`` (hysteresis), dilated by ``dilate_cells`` so the thin fringe of a smooth
+   defect is integrated too. Regions smaller than ``min_area_mm2`` are dropped.
+5. **Measure** each defect from the *unsmoothed* cell means (noise is zero-mean, so sums are
+   unbiased): volume ``V = sum ((r + h)^2 - r^2) / 2 dtheta dx`` between the nominal radius ``r``
+   and the measured surface (the exact volume element of a radial height field), the volume
+   centroid (the same cylindrical moments), the footprint area ``sum r dtheta dx``, and the maximum
+   height/depth from a quadratic fit of the raw points within ``peak_fit_radius_mm`` of the
+   smoothed peak (a raw maximum would be biased upward by the noise, a smoothed one downward).
+6. **False features at sharp geometry** (a line scanner's "small cavities mistaken as tiny bumps"
+   at edges): a region is suppressed only when most of its points lie within
+   ``sharp_edge_margin_mm`` of a sharp CAD edge (dihedral angle above ``sharp_edge_angle_deg``)
+   *and* its height stays below ``false_feature_max_height_mm``. A real defect away from edges,
+   however small, is never suppressed by this test, nor one at an edge that is higher than an
+   optical artefact can be.
+
+``max_height_mm`` is the magnitude (height for excess, depth for missing material).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cvrepair_rs import _native, frames
+from cvrepair_rs.errors import InputError
+from cvrepair_rs.register import ICPParams, register, signed_distance
+
+
+class IdentifyParams(BaseModel):
+    """Settings of :func:`identify` (lengths mm, angles in the unit their name says)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    icp: ICPParams = Field(default_factory=ICPParams, description="registration of the scan to the CAD model")
+    k_sigma: float = Field(5.0, gt=0, description="seed threshold: a defect must reach k_sigma * sigma_map somewhere")
+    grow_k_sigma: float = Field(1.5, gt=0, description="a defect extends over cells beyond grow_k_sigma * sigma_map")
+    noise_mm: float | None = Field(None, gt=0, description="per-point noise sigma; None = measured (1.4826 MAD)")
+    min_area_mm2: float = Field(2.0, ge=0, description="smaller regions are not reported")
+    grid_mm: float | None = Field(None, gt=0, description="cell of the unwrapped (theta, x) grid; None = 2 x scan spacing")
+    smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the map smoothing, in cells")
+    dilate_cells: int = Field(1, ge=0, le=10, description="cells added around each region to integrate its fringe")
+    peak_fit_radius_mm: float = Field(3.0, gt=0, description="radius of the quadratic peak fit")
+    sharp_edge_angle_deg: float = Field(30.0, gt=0, lt=180, description="CAD edges with a larger dihedral turn are sharp")
+    sharp_edge_margin_mm: float | None = Field(None, gt=0, description="'near a sharp edge' distance; None = 3 cells")
+    false_feature_max_height_mm: float = Field(
+        0.5, ge=0, description="regions at sharp edges below this height are optical false features")
+    lateral_normal_max: float = Field(0.5, gt=0, le=1, description="points whose CAD normal has |n_x| above this are not on the lateral surface")
+
+
+@dataclass
+class DeviationGrid:
+    """The unwrapped deviation map of a turned part (part frame P): cell centres ``theta_rad``
+    (n_theta,) and ``x_mm`` (n_x,); per cell ``count``, raw mean ``deviation_mm`` (NaN where
+    empty), ``smoothed_mm``, nominal radius ``radius_mm`` and defect ``label`` (0 = none, i = the
+    i-th defect)."""
+
+    theta_rad: np.ndarray
+    x_mm: np.ndarray
+    count: np.ndarray
+    deviation_mm: np.ndarray
+    smoothed_mm: np.ndarray
+    radius_mm: np.ndarray
+    label: np.ndarray
+
+    @property
+    def dtheta(self) -> float:
+        return float(2 * np.pi / self.theta_rad.shape[0])
+
+    @property
+    def dx(self) -> float:
+        return float(self.x_mm[1] - self.x_mm[0]) if self.x_mm.shape[0] > 1 else 1.0
+
+
+@dataclass
+class Inspection:
+    """The result of :func:`identify`: ``defects`` (dicts as in ``defects.json``), ``cloud`` (the
+    scan in the part frame with ``scalars["deviation"]`` mm), ``registration`` (dict),
+    ``thresholds`` (dict), ``grid`` (:class:`DeviationGrid`), ``defect_points`` (one index array
+    into ``cloud`` per defect), ``suppressed`` (regions rejected and why), ``warnings``."""
+
+    defects: list[dict[str, Any]]
+    cloud: Any
+    registration: dict[str, Any]
+    thresholds: dict[str, Any]
+    grid: DeviationGrid
+    defect_points: list[np.ndarray]
+    suppressed: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``defects.json`` content (CONVENTIONS): frame, defects, registration, thresholds."""
+        return {
+            "frame": "part",
+            "units": "mm",
+            "defects": self.defects,
+            "registration": self.registration,
+            "thresholds": self.thresholds,
+            "suppressed": self.suppressed,
+            "warnings": self.warnings,
+            "source": self.source,
+        }
+
+    def write(self, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+        """Write ``defects.json``, ``deviation.ply`` (cloud coloured by deviation),
+        ``defect_NN.ply`` (each defect's points), ``deviation_grid.npz`` (the height field for
+        path planning), ``deviation_map.png`` and ``deviation_3d.png``, atomically."""
+        from cvrepair_rs import io, report_plots
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        written: dict[str, Path] = {}
+        dev = self.cloud.scalars["deviation"]
+        rgb = deviation_colours(dev, self.colour_limit_mm())
+        io.write_ply(out / "deviation.ply", self.cloud.points, scalars={
+            "deviation": dev, "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]},
+            comment="frame part\nunits mm\ndeviation = signed distance to the CAD surface, + outside")
+        written["deviation.ply"] = out / "deviation.ply"
+        for d, idx in zip(self.defects, self.defect_points):
+            name = d["point_cloud"]
+            io.write_ply(out / name, self.cloud.points[idx], scalars={"deviation": dev[idx]},
+                         comment=f"frame part\nunits mm\ndefect {d['id']} ({d['kind']})")
+            written[name] = out / name
+        g = self.grid
+        with io.atomic_path(out / "deviation_grid.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, theta_rad=g.theta_rad, x_mm=g.x_mm, count=g.count, deviation_mm=g.deviation_mm,
+                                    smoothed_mm=g.smoothed_mm, radius_mm=g.radius_mm, label=g.label)
+        written["deviation_grid.npz"] = out / "deviation_grid.npz"
+        for name, fn in (("deviation_map.png", report_plots.deviation_map), ("deviation_3d.png", report_plots.deviation_3d)):
+            with io.atomic_path(out / name) as tmp:
+                fn(self, tmp)
+            written[name] = out / name
+        doc = self.to_json()
+        doc["files"] = sorted(written)
+        io.write_json(out / "defects.json", doc)
+        written["defects.json"] = out / "defects.json"
+        return written
+
+    def colour_limit_mm(self) -> float:
+        """Symmetric colour-scale limit: the largest defect height, at least 6 sigma of the map."""
+        peaks = [d["max_height_mm"] for d in self.defects]
+        return float(max([6 * self.thresholds["map_sigma_mm"], *peaks, 1e-3]))
+
+
+def deviation_colours(deviation: np.ndarray, limit: float) -> np.ndarray:
+    """(N, 3) uint8 RGB on a diverging blue-white-red scale, -limit..+limit mm."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["RdBu_r"]
+    u = np.clip((np.asarray(deviation) + limit) / (2 * limit), 0, 1)
+    return (cmap(u)[:, :3] * 255 + 0.5).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------
+# segmentation on the unwrapped surface
+# --------------------------------------------------------------------------------------------
+
+
+def _gauss_kernel(sigma: float) -> np.ndarray:
+    if sigma <= 0:
+        return np.ones(1)
+    r = int(np.ceil(3 * sigma))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    return k / k.sum()
+
+
+def _smooth(a: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable Gaussian filter: periodic along axis 0 (theta), zero-padded along axis 1 (x)."""
+    k = _gauss_kernel(sigma)
+    r = k.shape[0] // 2
+    if r == 0:
+        return a.copy()
+    padded = np.concatenate([a[-r:], a, a[:r]], axis=0)
+    out = np.apply_along_axis(lambda v: np.convolve(v, k, mode="valid"), 0, padded)
+    return np.apply_along_axis(lambda v: np.convolve(v, k, mode="same"), 1, out)
+
+
+def _components(mask: np.ndarray) -> list[np.ndarray]:
+    """8-connected components of ``mask`` (periodic along axis 0), each as (n, 2) cell indices."""
+    n0, n1 = mask.shape
+    seen = np.zeros_like(mask, dtype=bool)
+    comps = []
+    for start in zip(*np.nonzero(mask)):
+        if seen[start]:
+            continue
+        seen[start] = True
+        queue = deque([start])
+        cells = []
+        while queue:
+            i, j = queue.popleft()
+            cells.append((i, j))
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    a, b = (i + di) % n0, j + dj
+                    if 0 <= b < n1 and mask[a, b] and not seen[a, b]:
+                        seen[a, b] = True
+                        queue.append((a, b))
+        comps.append(np.array(cells))
+    return comps
+
+
+def _dilate(region: np.ndarray, free: np.ndarray, steps: int) -> np.ndarray:
+    """Grow the boolean ``region`` by ``steps`` 8-neighbour rings into ``free`` cells."""
+    out = region.copy()
+    for _ in range(steps):
+        grown = out.copy()
+        for di in (-1, 0, 1):
+            rolled = np.roll(out, di, axis=0)
+            for dj in (-1, 0, 1):
+                shifted = np.zeros_like(rolled)
+                if dj > 0:
+                    shifted[:, dj:] = rolled[:, :-dj]
+                elif dj < 0:
+                    shifted[:, :dj] = rolled[:, -dj:]
+                else:
+                    shifted = rolled
+                grown |= shifted
+        out = grown & (free | out)
+    return out
+
+
+def _peak_height(theta: np.ndarray, x: np.ndarray, dev: np.ndarray, r: float, peak: tuple[float, float],
+                 radius: float, sign: float) -> float:
+    """Extreme of a quadratic fitted to the raw deviations within ``radius`` of ``peak``
+    (unwrapped coordinates s = r dtheta and x), as a magnitude."""
+    ds = r * ((theta - peak[0] + np.pi) % (2 * np.pi) - np.pi)
+    dx = x - peak[1]
+    near = ds**2 + dx**2 <= radius**2
+    if near.sum() < 12:
+        return float(np.max(sign * dev[near])) if near.any() else float("nan")
+    s, u, h = ds[near], dx[near], dev[near]
+    A = np.column_stack([np.ones_like(s), s, u, s * s, s * u, u * u])
+    c, *_ = np.linalg.lstsq(A, h, rcond=None)
+    # stationary point of c0 + c1 s + c2 u + c3 s^2 + c4 s u + c5 u^2
+    H = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+    value = c[0]
+    try:
+        st = np.linalg.solve(H, -c[1:3])
+        definite = np.all(np.linalg.eigvalsh(-sign * H) > 0)
+        if definite and st @ st <= radius**2:
+            value = c[0] + c[1] * st[0] + c[2] * st[1] + c[3] * st[0] ** 2 + c[4] * st[0] * st[1] + c[5] * st[1] ** 2
+    except np.linalg.LinAlgError:
+        pass
+    return float(sign * value)
+
+
+def _sharp_edge_samples(vertices: np.ndarray, faces: np.ndarray, angle_deg: float, step: float) -> np.ndarray:
+    """Points every ``step`` mm along the CAD edges whose dihedral turn exceeds ``angle_deg``."""
+    import trimesh
+
+    m = trimesh.Trimesh(vertices, faces, process=False)
+    sharp = m.face_adjacency_angles > np.radians(angle_deg)
+    edges = m.face_adjacency_edges[sharp]
+    if edges.shape[0] == 0:
+        return np.empty((0, 3))
+    a, b = m.vertices[edges[:, 0]], m.vertices[edges[:, 1]]
+    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step)).astype(int)
+    t = np.concatenate([np.arange(k + 1) / k for k in n])
+    rep = np.repeat(np.arange(edges.shape[0]), n + 1)
+    return np.ascontiguousarray(a[rep] + t[:, None] * (b[rep] - a[rep]))
+
+
+def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndarray, normal: np.ndarray,
+                   usable: np.ndarray, params: IdentifyParams, spacing: float,
+                   sharp_edges: np.ndarray) -> tuple[list[dict], list[np.ndarray], list[dict], DeviationGrid, dict]:
+    """Segment the deviation of a turned part (axis +x_P) into defects on the unwrapped grid.
+
+    Inputs are per point in P (mm): scan points, signed deviation, closest CAD point and CAD
+    normal there, and a mask of points to use. Returns ``(defects, point indices per defect,
+    suppressed regions, grid, thresholds)``; see the module docs for the method.
+    """
+    lateral = usable & (np.abs(normal[:, 0]) < params.lateral_normal_max)
+    if lateral.sum() < 10:
+        raise InputError("identify: fewer than 10 scan points lie on the lateral surface of the turned CAD part; "
+                         "is +x_P the part's centre line?")
+    idx_lat = np.nonzero(lateral)[0]
+    th = np.arctan2(closest[idx_lat, 2], closest[idx_lat, 1]) % (2 * np.pi)
+    xs = closest[idx_lat, 0]
+    rc = np.hypot(closest[idx_lat, 1], closest[idx_lat, 2])
+    dev = deviation[idx_lat]
+    cell = params.grid_mm or 2.0 * spacing
+    r_ref = float(np.median(rc))
+    n_th = max(8, int(np.ceil(2 * np.pi * r_ref / cell)))
+    dth = 2 * np.pi / n_th
+    x0, x1 = float(xs.min()), float(xs.max())
+    n_x = max(1, int(np.ceil((x1 - x0) / cell)))
+    dx = (x1 - x0) / n_x if x1 > x0 else cell
+    it = np.minimum((th / dth).astype(int), n_th - 1)
+    ix = np.minimum(((xs - x0) / dx).astype(int), n_x - 1)
+    flat = it * n_x + ix
+    count = np.bincount(flat, minlength=n_th * n_x).reshape(n_th, n_x).astype(float)
+    sum_dev = np.bincount(flat, weights=dev, minlength=n_th * n_x).reshape(n_th, n_x)
+    sum_r = np.bincount(flat, weights=rc, minlength=n_th * n_x).reshape(n_th, n_x)
+    has = count > 0
+    mean_dev = np.where(has, sum_dev / np.maximum(count, 1), np.nan)
+    radius = np.where(has, sum_r / np.maximum(count, 1), r_ref)
+    wsum = _smooth(count, params.smoothing_cells)
+    smoothed = np.where(wsum > 1e-9, _smooth(sum_dev, params.smoothing_cells) / np.maximum(wsum, 1e-12), 0.0)
+    smoothed = np.where(wsum > 0.05 * np.median(wsum[has]), smoothed, 0.0)
+    sigma_pt = params.noise_mm or float(1.4826 * np.median(np.abs(dev - np.median(dev))))
+    valid_s = smoothed[has]
+    sigma_map = float(1.4826 * np.median(np.abs(valid_s - np.median(valid_s))))
+    sigma_map = max(sigma_map, 1e-9)
+    seed_t, grow_t = params.k_sigma * sigma_map, params.grow_k_sigma * sigma_map
+    margin = params.sharp_edge_margin_mm or 3 * cell
+    if sharp_edges.shape[0]:
+        edge_dist, _ = _native.KdTree(sharp_edges).nearest(np.ascontiguousarray(points_P[idx_lat]))
+        near_edge = np.asarray(edge_dist) <= margin
+    else:
+        near_edge = np.zeros(idx_lat.shape[0], dtype=bool)
+    theta_c = (np.arange(n_th) + 0.5) * dth
+    x_c = x0 + (np.arange(n_x) + 0.5) * dx
+    label = np.zeros((n_th, n_x), dtype=np.int32)
+    taken = np.zeros((n_th, n_x), dtype=bool)
+    defects, members, suppressed = [], [], []
+    point_cell = flat
+    for kind, sign in (("excess", 1.0), ("missing", -1.0)):
+        grow = sign * smoothed > grow_t
+        seed = sign * smoothed > seed_t
+        for comp in _components(grow):
+            if not seed[comp[:, 0], comp[:, 1]].any():
+                continue
+            region = np.zeros_like(grow)
+            region[comp[:, 0], comp[:, 1]] = True
+            region = _dilate(region, ~taken & ~(-sign * smoothed > grow_t), params.dilate_cells)
+            cells_flat = np.nonzero(region.ravel())[0]
+            in_region = np.isin(point_cell, cells_flat)
+            pts_idx = idx_lat[in_region]
+            r_cell = radius[region]
+            h_cell = np.where(has[region], mean_dev[region], smoothed[region])
+            area = float(np.sum(r_cell * dth * dx))
+            r_in, r_out = r_cell, r_cell + h_cell
+            dV = (r_out**2 - r_in**2) / 2 * dth * dx
+            vol = float(np.sum(dV))
+            if area < params.min_area_mm2 or sign * vol <= 0 or pts_idx.shape[0] == 0:
+                continue
+            ti, xi = np.nonzero(region)
+            m_r = (r_out**3 - r_in**3) / 3 * dth * dx
+            centroid = np.array([np.sum(x_c[xi] * dV) / vol, np.sum(np.cos(theta_c[ti]) * m_r) / vol,
+                                 np.sum(np.sin(theta_c[ti]) * m_r) / vol])
+            k_peak = int(np.argmax(sign * np.where(region, smoothed, -np.inf * sign)))
+            pk = (theta_c[k_peak // n_x], x_c[k_peak % n_x])
+            height = _peak_height(th, xs, dev, float(radius.ravel()[k_peak]), pk, params.peak_fit_radius_mm, sign)
+            frac_edge = float(near_edge[in_region].mean())
+            entry_region = {"kind": kind, "area_mm2": area, "max_height_mm": height, "n_points": int(pts_idx.shape[0]),
+                            "centroid_mm": centroid, "near_sharp_edge_fraction": frac_edge}
+            if frac_edge >= 0.5 and height < params.false_feature_max_height_mm:
+                suppressed.append({**entry_region, "reason": "false feature at a sharp CAD edge (low and on the edge)"})
+                continue
+            taken |= region
+            label[region] = len(defects) + 1
+            p = points_P[pts_idx]
+            peak_r = float(radius.ravel()[k_peak]) + sign * height
+            defects.append({
+                "id": len(defects) + 1,
+                "kind": kind,
+                "centroid_mm": centroid,
+                "bbox_min_mm": p.min(axis=0),
+                "bbox_max_mm": p.max(axis=0),
+                "volume_mm3": abs(vol),
+                "max_height_mm": height,
+                "area_mm2": area,
+                "n_points": int(pts_idx.shape[0]),
+                "peak_mm": np.array([pk[1], peak_r * np.cos(pk[0]), peak_r * np.sin(pk[0])]),
+                "theta_range_rad": [float(theta_c[ti].min() - dth / 2), float(theta_c[ti].max() + dth / 2)],
+                "x_range_mm": [float(x_c[xi].min() - dx / 2), float(x_c[xi].max() + dx / 2)],
+                "near_sharp_edge_fraction": frac_edge,
+                "point_cloud": f"defect_{len(defects) + 1:02d}.ply",
+            })
+            members.append(pts_idx)
+    grid = DeviationGrid(theta_rad=theta_c, x_mm=x_c, count=count.astype(np.int32), deviation_mm=mean_dev,
+                         smoothed_mm=smoothed, radius_mm=radius, label=label)
+    thresholds = {
+        "noise_sigma_mm": sigma_pt, "noise_source": "given" if params.noise_mm else "measured (1.4826 MAD of lateral deviations)",
+        "map_sigma_mm": sigma_map, "k_sigma": params.k_sigma, "seed_threshold_mm": seed_t,
+        "grow_k_sigma": params.grow_k_sigma, "grow_threshold_mm": grow_t, "min_area_mm2": params.min_area_mm2,
+        "grid_mm": cell, "grid_shape": [n_th, n_x], "smoothing_cells": params.smoothing_cells,
+        "dilate_cells": params.dilate_cells, "peak_fit_radius_mm": params.peak_fit_radius_mm,
+        "sharp_edge_angle_deg": params.sharp_edge_angle_deg, "sharp_edge_margin_mm": margin,
+        "false_feature_max_height_mm": params.false_feature_max_height_mm,
+        "n_points_segmented": int(idx_lat.shape[0]), "n_points_not_lateral": int(usable.sum() - lateral.sum()),
+    }
+    return defects, members, suppressed, grid, thresholds
+
+
+# --------------------------------------------------------------------------------------------
+# the stage
+# --------------------------------------------------------------------------------------------
+
+
+def _load_cad(cad_mesh: Any) -> tuple[np.ndarray, np.ndarray]:
+    from cvrepair_rs import io
+
+    if isinstance(cad_mesh, (str, os.PathLike)):
+        return io.load_mesh(cad_mesh)
+    if isinstance(cad_mesh, tuple):
+        return np.asarray(cad_mesh[0], dtype=np.float64), np.asarray(cad_mesh[1], dtype=np.int64)
+    if hasattr(cad_mesh, "vertices") and hasattr(cad_mesh, "faces"):
+        return np.asarray(cad_mesh.vertices, dtype=np.float64), np.asarray(cad_mesh.faces, dtype=np.int64)
+    raise InputError(f"cad_mesh: expected a mesh path, a trimesh.Trimesh or (vertices, faces), got {type(cad_mesh).__name__}")
+
+
+def identify(
+    scan: Any,
+    calibration: dict | None,
+    cad_mesh: Any,
+    *,
+    params: IdentifyParams | None = None,
+    mounting: Any = None,
+    T_table_laser: np.ndarray | None = None,
+    T_table_stage: np.ndarray | None = None,
+    allow_nominal: bool = False,
+) -> Inspection:
+    """Find the defects of the part in ``scan`` (a :class:`~cvrepair_rs.archive.Scan` or an
+    archive path) against its CAD model ``cad_mesh`` (path, trimesh or ``(vertices, faces)`` in
+    the part frame P, mm).
+
+    Poses come from ``calibration`` (``calibration.json`` content, see
+    :func:`cvrepair_rs.reconstruct.poses_for`); ``T_table_laser`` (K, 4, 4) and ``T_table_stage``
+    override them explicitly (e.g. when no calibration exists yet), and ``mounting`` gives the
+    prior ``T_stage_part0`` (array, text or JSON file). ``allow_nominal`` lets a calibration
+    without this mount fall back to the nominal scanner pose (with a warning).
+
+    Returns an :class:`Inspection`; every defect is in P. Raises :class:`InputError` for bad
+    input and :class:`RegistrationError` when the scan cannot be registered to the CAD model.
+    """
+    from cvrepair_rs import archive
+    from cvrepair_rs.reconstruct import FilterParams, poses_for, reconstruct
+
+    params = params or IdentifyParams()
+    if isinstance(scan, (str, os.PathLike)):
+        scan = archive.read_scan(scan)
+    verts, faces = _load_cad(cad_mesh)
+    mesh = _native.Mesh(np.ascontiguousarray(verts), np.ascontiguousarray(faces))
+    notes: list[str] = []
+    if not mesh.is_oriented:
+        notes.append("CAD mesh is not a closed, consistently oriented surface: deviation signs are unreliable "
+                     "near its open or non-manifold edges")
+    if mesh.dropped_triangles:
+        notes.append(f"CAD mesh: {mesh.dropped_triangles} degenerate or duplicate triangles ignored")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        poses = poses_for(scan, calibration, mounting, allow_nominal=allow_nominal or T_table_laser is not None)
+    if T_table_laser is not None:
+        poses.T_table_laser = np.asarray(T_table_laser, dtype=np.float64).reshape(-1, 4, 4)
+        poses.sources["T_table_laser"] = "given explicitly"
+    else:
+        notes += [str(w.message) for w in caught]
+    if T_table_stage is not None:
+        poses.T_table_stage = frames.check_transform(T_table_stage, "T_table_stage")
+        poses.sources["T_table_stage"] = "given explicitly"
+    T_prior = poses.T_stage_part0
+    cloud = reconstruct(scan, frame="part", **poses.kwargs(), filters=FilterParams())
+    if len(cloud) < 100:
+        raise InputError(f"identify: only {len(cloud)} valid points in the scan; expected a scanned part")
+    reg = register(cloud.points, mesh, np.eye(4), params.icp)
+    T_P_prior = reg.T_target_source
+    T_stage_part0 = T_prior @ frames.inv(T_P_prior)
+    cloud.points = np.ascontiguousarray(frames.apply(T_P_prior, cloud.points))
+    cloud.frame = "part"
+    sd = signed_distance(mesh, cloud.points) if mesh.is_oriented else _native.signed_distance(mesh, cloud.points)
+    deviation = np.asarray(sd["distance"])
+    cloud.scalars["deviation"] = deviation
+    usable = np.asarray(sd["sign_reliable"], dtype=bool)
+    spacing = float(reg.spacing)
+    cell = params.grid_mm or 2.0 * spacing
+    edges = _sharp_edge_samples(verts, faces, params.sharp_edge_angle_deg, cell / 2)
+    defects, members, suppressed, grid, thresholds = segment_turned(
+        cloud.points, deviation, np.asarray(sd["closest"]), np.asarray(sd["normal"]), usable, params, spacing, edges)
+    registration = {
+        "T_stage_part0": T_stage_part0,
+        "T_stage_part0_prior": T_prior,
+        "T_part_priorpart": T_P_prior,
+        "rmse": reg.rmse, "fitness": reg.fitness, "iterations": reg.iterations, "converged": reg.converged,
+        "stop_reason": reg.stop_reason, "method": reg.method, "kernel": reg.kernel,
+        "held_directions": reg.held, "eigenvalue_ratios": reg.eigenvalue_ratios,
+        "final_max_distance_mm": reg.final_max_distance, "poses": poses.sources,
+    }
+    if not reg.converged:
+        notes.append(f"registration did not converge ({reg.stop_reason}); deviations may be biased")
+    return Inspection(defects=defects, cloud=cloud, registration=registration, thresholds=thresholds, grid=grid,
+                      defect_points=members, suppressed=suppressed, warnings=notes,
+                      source={"archive": str(scan.path) if scan.path else None, "part": scan.part_name, "mount": scan.mount})
