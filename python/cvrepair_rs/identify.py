@@ -19,7 +19,10 @@ Pipeline (frames per CONVENTIONS; lengths mm, angles rad):
    part) sets the thresholds. A defect is a connected region (8-neighbour, periodic in theta) of
    cells beyond ``grow_k_sigma * sigma_map`` of one sign that contains at least one cell beyond
    ``k_sigma * sigma_map`` (hysteresis), dilated by ``dilate_cells`` so the thin fringe of a smooth
-   defect is integrated too. Regions smaller than ``min_area_mm2`` are dropped.
+   defect is integrated too. ``area_mm2`` is the footprint beyond the grow threshold (before
+   dilation; a smooth defect's zero-height rim is not counted), ``integration_area_mm2`` the
+   dilated region its volume is integrated over. Regions with ``area_mm2 < min_area_mm2`` are
+   dropped.
 5. **Measure** each defect from the *unsmoothed* cell means (noise is zero-mean, so sums are
    unbiased): volume ``V = sum ((r + h)^2 - r^2) / 2 dtheta dx`` between the nominal radius ``r``
    and the measured surface (the exact volume element of a radial height field), the volume
@@ -58,14 +61,17 @@ class IdentifyParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    icp: ICPParams = Field(default_factory=ICPParams, description="registration of the scan to the CAD model")
+    icp: ICPParams = Field(
+        default_factory=lambda: ICPParams(normal_compatibility_deg=45.0),
+        description="registration of the scan to the CAD model (normal compatibility on, so scan points beside an "
+                    "edge of the CAD are not matched to the face across it)")
     k_sigma: float = Field(5.0, gt=0, description="seed threshold: a defect must reach k_sigma * sigma_map somewhere")
-    grow_k_sigma: float = Field(1.5, gt=0, description="a defect extends over cells beyond grow_k_sigma * sigma_map")
+    grow_k_sigma: float = Field(3.0, gt=0, description="a defect extends over cells beyond grow_k_sigma * sigma_map")
     noise_mm: float | None = Field(None, gt=0, description="per-point noise sigma; None = measured (1.4826 MAD)")
     min_area_mm2: float = Field(2.0, ge=0, description="smaller regions are not reported")
     grid_mm: float | None = Field(None, gt=0, description="cell of the unwrapped (theta, x) grid; None = 2 x scan spacing")
     smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the map smoothing, in cells")
-    dilate_cells: int = Field(1, ge=0, le=10, description="cells added around each region to integrate its fringe")
+    dilate_cells: int = Field(2, ge=0, le=10, description="cells added around each region to integrate its fringe")
     peak_fit_radius_mm: float = Field(3.0, gt=0, description="radius of the quadratic peak fit")
     sharp_edge_angle_deg: float = Field(30.0, gt=0, lt=180, description="CAD edges with a larger dihedral turn are sharp")
     sharp_edge_margin_mm: float | None = Field(None, gt=0, description="'near a sharp edge' distance; None = 3 cells")
@@ -79,7 +85,7 @@ class DeviationGrid:
     """The unwrapped deviation map of a turned part (part frame P): cell centres ``theta_rad``
     (n_theta,) and ``x_mm`` (n_x,); per cell ``count``, raw mean ``deviation_mm`` (NaN where
     empty), ``smoothed_mm``, nominal radius ``radius_mm`` and defect ``label`` (0 = none, i = the
-    i-th defect)."""
+    i-th defect); ``covered`` marks cells the smoothed map is defined on (data nearby)."""
 
     theta_rad: np.ndarray
     x_mm: np.ndarray
@@ -88,6 +94,7 @@ class DeviationGrid:
     smoothed_mm: np.ndarray
     radius_mm: np.ndarray
     label: np.ndarray
+    covered: np.ndarray | None = None
 
     @property
     def dtheta(self) -> float:
@@ -132,7 +139,7 @@ class Inspection:
         """Write ``defects.json``, ``deviation.ply`` (cloud coloured by deviation),
         ``defect_NN.ply`` (each defect's points), ``deviation_grid.npz`` (the height field for
         path planning), ``deviation_map.png`` and ``deviation_3d.png``, atomically."""
-        from cvrepair_rs import io, report_plots
+        from cvrepair_rs import io
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -152,9 +159,10 @@ class Inspection:
         with io.atomic_path(out / "deviation_grid.npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, theta_rad=g.theta_rad, x_mm=g.x_mm, count=g.count, deviation_mm=g.deviation_mm,
-                                    smoothed_mm=g.smoothed_mm, radius_mm=g.radius_mm, label=g.label)
+                                    smoothed_mm=g.smoothed_mm, radius_mm=g.radius_mm, label=g.label,
+                                    covered=g.covered if g.covered is not None else g.count > 0)
         written["deviation_grid.npz"] = out / "deviation_grid.npz"
-        for name, fn in (("deviation_map.png", report_plots.deviation_map), ("deviation_3d.png", report_plots.deviation_3d)):
+        for name, fn in (("deviation_map.png", plot_deviation_map), ("deviation_3d.png", plot_deviation_3d)):
             with io.atomic_path(out / name) as tmp:
                 fn(self, tmp)
             written[name] = out / name
@@ -177,6 +185,87 @@ def deviation_colours(deviation: np.ndarray, limit: float) -> np.ndarray:
     cmap = matplotlib.colormaps["RdBu_r"]
     u = np.clip((np.asarray(deviation) + limit) / (2 * limit), 0, 1)
     return (cmap(u)[:, :3] * 255 + 0.5).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------
+# figures
+# --------------------------------------------------------------------------------------------
+
+
+def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
+    """PNG of the unwrapped (theta, x) deviation map (part frame): diverging colours centred on
+    zero, a colour bar in mm, each defect outlined and numbered."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = insp.grid
+    lim = insp.colour_limit_mm()
+    fig, ax = plt.subplots(figsize=(10, 5.5), dpi=110)
+    shown = np.where(g.covered if g.covered is not None else g.count > 0, g.smoothed_mm, np.nan)
+    extent = (g.x_mm[0] - g.dx / 2, g.x_mm[-1] + g.dx / 2, 0.0, 360.0)
+    im = ax.imshow(shown, origin="lower", aspect="auto", extent=extent, cmap="RdBu_r", vmin=-lim, vmax=lim,
+                   interpolation="nearest")
+    cb = fig.colorbar(im, ax=ax)
+    cb.set_label("signed deviation from CAD, mm  (+ excess, - missing)")
+    if insp.defects:
+        ax.contour(g.x_mm, np.degrees(g.theta_rad), (g.label > 0).astype(float), levels=[0.5], colors="k", linewidths=0.8)
+    for d in insp.defects:
+        x, y, z = d["peak_mm"]
+        ax.annotate(f"#{d['id']} {d['kind']}\n{d['volume_mm3']:.1f} mm$^3$, {d['max_height_mm']:.2f} mm",
+                    (x, np.degrees(np.arctan2(z, y)) % 360), fontsize=8, ha="left", va="bottom",
+                    bbox={"boxstyle": "round", "fc": "white", "alpha": 0.8})
+    ax.set_xlabel("x along the part axis, mm (part frame)")
+    ax.set_ylabel("theta about +x, deg")
+    t = insp.thresholds
+    ax.set_title(f"deviation map: {len(insp.defects)} defect(s); noise {t['noise_sigma_mm']:.3f} mm, "
+                 f"threshold {t['seed_threshold_mm']:.3f} mm (map), min area {t['min_area_mm2']} mm$^2$", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+
+
+def plot_deviation_3d(insp: Inspection, path: str | os.PathLike[str], max_points: int = 25_000) -> None:
+    """PNG of a 3-D view of the registered scan coloured by deviation (part frame), defects
+    boxed and numbered (in the manner of the paper's Fig. 10)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = insp.cloud.points
+    dev = insp.cloud.scalars["deviation"]
+    step = max(1, pts.shape[0] // max_points)
+    p, d = pts[::step], dev[::step]
+    lim = insp.colour_limit_mm()
+    fig = plt.figure(figsize=(9, 6), dpi=110)
+    ax = fig.add_subplot(projection="3d")
+    # coolwarm's neutral centre is grey, so the nominal surface stays visible against the panes
+    sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=d, cmap="coolwarm", vmin=-lim, vmax=lim, s=1.2, linewidths=0)
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_pane_color((0.25, 0.25, 0.28, 1.0))
+    for dd in insp.defects:
+        lo, hi = np.asarray(dd["bbox_min_mm"]), np.asarray(dd["bbox_max_mm"])
+        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+        for i in range(8):
+            for j in range(i + 1, 8):
+                if np.sum(corners[i] != corners[j]) == 1:
+                    ax.plot(*zip(corners[i], corners[j]), color="k", lw=0.6)
+        ax.text(*hi, f"#{dd['id']} {dd['kind']} {dd['volume_mm3']:.0f} mm$^3$", fontsize=8)
+    span = (pts.max(axis=0) - pts.min(axis=0)).max() / 2
+    mid = (pts.max(axis=0) + pts.min(axis=0)) / 2
+    ax.set_xlim(mid[0] - span, mid[0] + span)
+    ax.set_ylim(mid[1] - span, mid[1] + span)
+    ax.set_zlim(mid[2] - span, mid[2] + span)
+    ax.set_xlabel("x, mm")
+    ax.set_ylabel("y, mm")
+    ax.set_zlabel("z, mm")
+    cb = fig.colorbar(sc, ax=ax, shrink=0.7)
+    cb.set_label("signed deviation, mm")
+    ax.set_title("registered scan vs CAD (part frame)", fontsize=10)
+    fig.savefig(path, format="png")
+    plt.close(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -324,7 +413,8 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
     radius = np.where(has, sum_r / np.maximum(count, 1), r_ref)
     wsum = _smooth(count, params.smoothing_cells)
     smoothed = np.where(wsum > 1e-9, _smooth(sum_dev, params.smoothing_cells) / np.maximum(wsum, 1e-12), 0.0)
-    smoothed = np.where(wsum > 0.05 * np.median(wsum[has]), smoothed, 0.0)
+    covered = wsum > 0.05 * np.median(wsum[has])
+    smoothed = np.where(covered, smoothed, 0.0)
     sigma_pt = params.noise_mm or float(1.4826 * np.median(np.abs(dev - np.median(dev))))
     valid_s = smoothed[has]
     sigma_map = float(1.4826 * np.median(np.abs(valid_s - np.median(valid_s))))
@@ -350,6 +440,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
                 continue
             region = np.zeros_like(grow)
             region[comp[:, 0], comp[:, 1]] = True
+            core_area = float(np.sum(radius[region] * dth * dx))
             region = _dilate(region, ~taken & ~(-sign * smoothed > grow_t), params.dilate_cells)
             cells_flat = np.nonzero(region.ravel())[0]
             in_region = np.isin(point_cell, cells_flat)
@@ -360,7 +451,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
             r_in, r_out = r_cell, r_cell + h_cell
             dV = (r_out**2 - r_in**2) / 2 * dth * dx
             vol = float(np.sum(dV))
-            if area < params.min_area_mm2 or sign * vol <= 0 or pts_idx.shape[0] == 0:
+            if core_area < params.min_area_mm2 or sign * vol <= 0 or pts_idx.shape[0] == 0:
                 continue
             ti, xi = np.nonzero(region)
             m_r = (r_out**3 - r_in**3) / 3 * dth * dx
@@ -370,7 +461,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
             pk = (theta_c[k_peak // n_x], x_c[k_peak % n_x])
             height = _peak_height(th, xs, dev, float(radius.ravel()[k_peak]), pk, params.peak_fit_radius_mm, sign)
             frac_edge = float(near_edge[in_region].mean())
-            entry_region = {"kind": kind, "area_mm2": area, "max_height_mm": height, "n_points": int(pts_idx.shape[0]),
+            entry_region = {"kind": kind, "area_mm2": core_area, "max_height_mm": height, "n_points": int(pts_idx.shape[0]),
                             "centroid_mm": centroid, "near_sharp_edge_fraction": frac_edge}
             if frac_edge >= 0.5 and height < params.false_feature_max_height_mm:
                 suppressed.append({**entry_region, "reason": "false feature at a sharp CAD edge (low and on the edge)"})
@@ -387,7 +478,8 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
                 "bbox_max_mm": p.max(axis=0),
                 "volume_mm3": abs(vol),
                 "max_height_mm": height,
-                "area_mm2": area,
+                "area_mm2": core_area,
+                "integration_area_mm2": area,
                 "n_points": int(pts_idx.shape[0]),
                 "peak_mm": np.array([pk[1], peak_r * np.cos(pk[0]), peak_r * np.sin(pk[0])]),
                 "theta_range_rad": [float(theta_c[ti].min() - dth / 2), float(theta_c[ti].max() + dth / 2)],
@@ -397,7 +489,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
             })
             members.append(pts_idx)
     grid = DeviationGrid(theta_rad=theta_c, x_mm=x_c, count=count.astype(np.int32), deviation_mm=mean_dev,
-                         smoothed_mm=smoothed, radius_mm=radius, label=label)
+                         smoothed_mm=smoothed, radius_mm=radius, label=label, covered=covered)
     thresholds = {
         "noise_sigma_mm": sigma_pt, "noise_source": "given" if params.noise_mm else "measured (1.4826 MAD of lateral deviations)",
         "map_sigma_mm": sigma_map, "k_sigma": params.k_sigma, "seed_threshold_mm": seed_t,

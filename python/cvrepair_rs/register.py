@@ -56,7 +56,9 @@ class ICPParams(BaseModel):
         1e-3, ge=0, lt=1, description="a direction is weak when its eigenvalue < ratio * largest eigenvalue")
     hold_weak_directions: bool = Field(True, description="hold weak directions at the initial guess (the prior)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this inlier fraction the result is a failure")
-    normal_neighbours: int = Field(10, ge=3, description="neighbours for PCA normals of a cloud target")
+    normal_neighbours: int = Field(10, ge=3, description="neighbours for PCA normals (cloud target; source when needed)")
+    normal_compatibility_deg: float | None = Field(
+        None, gt=0, le=90, description="reject pairs whose source and target normals differ by more than this; None = off")
     raise_on_failure: bool = Field(True, description="raise RegistrationError on insufficient overlap instead of flagging")
 
     def native_kwargs(self) -> dict[str, Any]:
@@ -68,7 +70,8 @@ class ICPParams(BaseModel):
             max_iterations=self.max_iterations, translation_tolerance=self.translation_tolerance,
             rotation_tolerance=self.rotation_tolerance_rad, relative_cost_tolerance=self.relative_cost_tolerance,
             degeneracy_ratio=self.degeneracy_ratio, hold_weak_directions=self.hold_weak_directions,
-            min_fitness=self.min_fitness,
+            min_fitness=self.min_fitness, normal_neighbours=self.normal_neighbours,
+            normal_compatibility=None if self.normal_compatibility_deg is None else float(np.radians(self.normal_compatibility_deg)),
         )
 
 

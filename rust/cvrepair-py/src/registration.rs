@@ -117,7 +117,7 @@ fn parse_params(
 #[pyo3(signature = (source, target, init=None, *, method="point_to_plane", kernel="tukey", kernel_scale=None,
     trim_fraction=1.0, voxel_sizes=Vec::new(), max_correspondence_distances=Vec::new(), max_iterations=60,
     translation_tolerance=None, rotation_tolerance=1e-5, relative_cost_tolerance=1e-6, degeneracy_ratio=1e-3,
-    hold_weak_directions=true, min_fitness=0.3))]
+    hold_weak_directions=true, min_fitness=0.3, normal_compatibility=None, normal_neighbours=10))]
 #[allow(clippy::too_many_arguments)]
 fn icp<'py>(
     py: Python<'py>,
@@ -137,17 +137,21 @@ fn icp<'py>(
     degeneracy_ratio: f64,
     hold_weak_directions: bool,
     min_fitness: f64,
+    normal_compatibility: Option<f64>,
+    normal_neighbours: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let src = rows(&source, "source")?;
     let init = match &init {
         Some(a) => transform(a, "init (T_target_source)")?,
         None => Matrix4::identity(),
     };
-    let params = parse_params(
+    let mut params = parse_params(
         method, kernel, kernel_scale, trim_fraction, voxel_sizes, max_correspondence_distances, max_iterations,
         translation_tolerance, rotation_tolerance, relative_cost_tolerance, degeneracy_ratio, hold_weak_directions,
         min_fitness,
     )?;
+    params.normal_compatibility = normal_compatibility;
+    params.normal_neighbours = normal_neighbours;
     let result = if let Ok(cloud) = target.cast::<PyCloudTarget>() {
         let t = &cloud.get().inner;
         run_detached(py, "icp", || core_icp::register(src, t, &init, &params))?

@@ -80,8 +80,11 @@ pub struct IcpParams {
     pub hold_weak_directions: bool,
     /// Below this final fitness the result is flagged (`converged = false`, insufficient overlap).
     pub min_fitness: f64,
-    /// Neighbours used for PCA normals of a cloud target.
+    /// Neighbours used for PCA normals of a cloud target (and of the source when needed).
     pub normal_neighbours: usize,
+    /// Reject a correspondence when the source normal (k-NN PCA, rotated by the current
+    /// estimate) and the target normal differ by more than this angle (rad). `None` = off.
+    pub normal_compatibility: Option<f64>,
 }
 
 impl Default for IcpParams {
@@ -101,6 +104,7 @@ impl Default for IcpParams {
             hold_weak_directions: true,
             min_fitness: 0.3,
             normal_neighbours: 10,
+            normal_compatibility: None,
         }
     }
 }
@@ -234,6 +238,11 @@ fn check_params(p: &IcpParams) -> Result<()> {
     if p.max_iterations == 0 {
         return bad("max_iterations = 0; expected at least 1".into());
     }
+    if let Some(a) = p.normal_compatibility {
+        if !(a > 0.0 && a <= std::f64::consts::FRAC_PI_2) {
+            return bad(format!("normal_compatibility = {a} rad; expected 0 < angle <= pi/2 or None"));
+        }
+    }
     if let Some(s) = p.kernel_scale {
         if !(s.is_finite() && s > 0.0) {
             return bad(format!("kernel_scale = {s}; expected a finite scale > 0 or None (automatic)"));
@@ -340,6 +349,7 @@ fn weak_axis_centre(weak: &[solver::WeakDirection], c: &Vector3<f64>, l: f64) ->
 
 fn run_level(
     source: &[[f64; 3]],
+    source_normals: Option<&[[f64; 3]]>,
     target: &dyn Target,
     t: &mut Matrix4<f64>,
     d_max: f64,
@@ -357,11 +367,21 @@ fn run_level(
     for it in 0..p.max_iterations {
         let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
         let tr = t.fixed_view::<3, 1>(0, 3).into_owned();
+        let min_cos = p.normal_compatibility.map(f64::cos);
         let matches: Vec<(Vector3<f64>, target::Match)> = source
             .par_iter()
-            .filter_map(|s| {
+            .enumerate()
+            .filter_map(|(i, s)| {
                 let q = rot * as_vec3(s) + tr;
-                target.closest(&q, d_max).map(|m| (q, m))
+                let m = target.closest(&q, d_max)?;
+                // A scan point matched across a sharp edge (the lateral surface of a shaft to its
+                // end face) would drag the part along its axis: such pairs disagree in normal.
+                if let (Some(ns), Some(nt), Some(c)) = (source_normals, m.normal.as_ref(), min_cos) {
+                    if (rot * as_vec3(&ns[i])).dot(nt).abs() < c {
+                        return None;
+                    }
+                }
+                Some((q, m))
             })
             .collect();
         if matches.len() < min_matches {
@@ -479,14 +499,20 @@ pub fn register(source: &[[f64; 3]], target: &dyn Target, init: &Matrix4<f64>, p
     let mut per_level = Vec::with_capacity(levels.len());
     let mut last: Option<LevelOutcome> = None;
     let d_final = levels.last().map(|l| l.1).unwrap_or(3.0 * h);
+    let source_normals = match params.normal_compatibility {
+        Some(_) => Some(prep::target_normals(source, params.normal_neighbours)?),
+        None => None,
+    };
     for &(voxel, d) in &levels {
-        let pts = prep::level_points(source, voxel)?;
+        let keep = prep::level_indices(source, voxel)?;
+        let pts: Vec<[f64; 3]> = keep.iter().map(|&i| source[i]).collect();
+        let nrm: Option<Vec<[f64; 3]>> = source_normals.as_ref().map(|n| keep.iter().map(|&i| n[i]).collect());
         let min_matches = 6usize.max(pts.len() / 100).min(pts.len());
         // A coarse level only has to bring the next one within reach: its tolerances grow with
         // its correspondence distance, so no time is spent polishing a coarse solution.
         let loosen = (d / d_final).max(1.0);
         let level_params = IcpParams { rotation_tolerance: params.rotation_tolerance * loosen, ..params.clone() };
-        let out = run_level(&pts, target, &mut t, d, &level_params, trans_tol * loosen, min_matches)?;
+        let out = run_level(&pts, nrm.as_deref(), target, &mut t, d, &level_params, trans_tol * loosen, min_matches)?;
         per_level.push(out.iterations);
         last = Some(out);
     }

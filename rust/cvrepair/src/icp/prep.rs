@@ -57,13 +57,13 @@ pub fn spacing(points: &[[f64; 3]]) -> Result<f64> {
     Ok(nn[mid])
 }
 
-/// The source points of one pyramid level: one representative per voxel of edge `voxel`
-/// ([`crate::filters::voxel_downsample`]), or all points when `voxel <= 0`.
-pub fn level_points(points: &[[f64; 3]], voxel: f64) -> Result<Vec<[f64; 3]>> {
+/// Indices of the source points of one pyramid level: one representative per voxel of edge
+/// `voxel` ([`crate::filters::voxel_downsample`]), or all points when `voxel <= 0`.
+pub fn level_indices(points: &[[f64; 3]], voxel: f64) -> Result<Vec<usize>> {
     if !(voxel > 0.0) {
-        return Ok(points.to_vec());
+        return Ok((0..points.len()).collect());
     }
-    Ok(crate::filters::voxel_downsample(points, voxel)?.into_iter().map(|i| points[i]).collect())
+    crate::filters::voxel_downsample(points, voxel)
 }
 
 /// Unit normals of a target cloud by k-NN PCA ([`crate::filters::estimate_normals`]); their sign
@@ -99,9 +99,9 @@ mod tests {
     }
 
     #[test]
-    fn level_points_keep_one_point_per_voxel() {
+    fn level_indices_keep_one_point_per_voxel() {
         let pts = vec![[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.0, 0.0]];
-        assert_eq!(level_points(&pts, 1.0).unwrap().len(), 2);
-        assert_eq!(level_points(&pts, 0.0).unwrap().len(), 3);
+        assert_eq!(level_indices(&pts, 1.0).unwrap().len(), 2);
+        assert_eq!(level_indices(&pts, 0.0).unwrap().len(), 3);
     }
 }
