@@ -23,8 +23,9 @@ Pipeline (frames per CONVENTIONS; lengths mm, angles rad):
    dilation; a smooth defect's zero-height rim is not counted), ``integration_area_mm2`` the
    dilated region its volume is integrated over. Regions with ``area_mm2 < min_area_mm2`` are
    dropped.
-5. **Measure** each defect from the *unsmoothed* cell means (noise is zero-mean, so sums are
-   unbiased): volume ``V = sum ((r + h)^2 - r^2) / 2 dtheta dx`` between the nominal radius ``r``
+5. **Measure** each defect from *unsmoothed* cell heights, each the value at the cell centre of a
+   local plane fitted to the raw points of its 3 x 3 neighbourhood (noise is zero-mean, so sums
+   are unbiased; a plain cell mean aliases with the scan's sampling phase): volume ``V = sum ((r + h)^2 - r^2) / 2 dtheta dx`` between the nominal radius ``r``
    and the measured surface (the exact volume element of a radial height field), the volume
    centroid (the same cylindrical moments), the footprint area ``sum r dtheta dx``, and the maximum
    height/depth from a quadratic fit of the raw points within ``peak_fit_radius_mm`` of the
@@ -72,7 +73,8 @@ class IdentifyParams(BaseModel):
     grid_mm: float | None = Field(None, gt=0, description="cell of the unwrapped (theta, x) grid; None = 2 x scan spacing")
     smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the map smoothing, in cells")
     dilate_cells: int = Field(2, ge=0, le=10, description="cells added around each region to integrate its fringe")
-    peak_fit_radius_mm: float = Field(3.0, gt=0, description="radius of the quadratic peak fit")
+    peak_fit_radius_mm: float = Field(
+        3.0, gt=0, description="radius of the quadratic peak fit (at most 0.4 x the footprint's equivalent radius)")
     sharp_edge_angle_deg: float = Field(30.0, gt=0, lt=180, description="CAD edges with a larger dihedral turn are sharp")
     sharp_edge_margin_mm: float | None = Field(None, gt=0, description="'near a sharp edge' distance; None = 3 cells")
     false_feature_max_height_mm: float = Field(
@@ -336,6 +338,50 @@ def _dilate(region: np.ndarray, free: np.ndarray, steps: int) -> np.ndarray:
     return out
 
 
+def _cell_heights(cells: np.ndarray, th: np.ndarray, xs: np.ndarray, dev: np.ndarray, order: np.ndarray,
+                  starts: np.ndarray, n_th: int, n_x: int, theta_c: np.ndarray, x_c: np.ndarray, r_ref: float,
+                  fallback: np.ndarray) -> np.ndarray:
+    """Height at the centre of each of ``cells`` ((n, 2) indices) from a linear least-squares fit
+    ``h = a + b s + c u`` to the raw points of its 3 x 3 cell neighbourhood (s = r dtheta, u = dx).
+
+    Why not the cell mean: scan samples rarely align with the grid, so a cell holds its samples off
+    centre (one row instead of two where the sampling phase slips); over a sloped defect the mean
+    then reports the height at the wrong place and the integral aliases by several percent. The
+    local plane is evaluated exactly at the centre, so that first-order error vanishes."""
+    out = np.empty(cells.shape[0])
+    for k, (i, j) in enumerate(cells):
+        idx = []
+        for di in (-1, 0, 1):
+            a = (i + di) % n_th
+            for dj in (-1, 0, 1):
+                b = j + dj
+                if 0 <= b < n_x:
+                    f = a * n_x + b
+                    idx.append(order[starts[f]:starts[f + 1]])
+        sel = np.concatenate(idx) if idx else np.empty(0, dtype=np.int64)
+        if sel.shape[0] < 4:
+            out[k] = fallback[k]
+            continue
+        s_ = r_ref * ((th[sel] - theta_c[i] + np.pi) % (2 * np.pi) - np.pi)
+        u_ = xs[sel] - x_c[j]
+        A = np.column_stack([np.ones_like(s_), s_, u_])
+        coef, _, rank, _ = np.linalg.lstsq(A, dev[sel], rcond=None)
+        out[k] = coef[0] if rank == 3 else float(np.mean(dev[sel]))
+    return out
+
+
+def _circular_range(theta: np.ndarray, dth: float) -> list[float]:
+    """[start, end] rad (end may exceed 2 pi) of the shortest arc holding every angle in
+    ``theta`` (sorted cell centres, in [0, 2 pi)), widened by half a cell each side: the
+    complement of the largest gap, so a defect across theta = 0 gets a short range."""
+    t = np.sort(theta)
+    gaps = np.diff(np.concatenate([t, [t[0] + 2 * np.pi]]))
+    k = int(np.argmax(gaps))
+    start = t[(k + 1) % t.shape[0]]
+    end = t[k] + (2 * np.pi if k + 1 < t.shape[0] else 0.0)
+    return [float(start - dth / 2), float(end + dth / 2)]
+
+
 def _peak_height(theta: np.ndarray, x: np.ndarray, dev: np.ndarray, r: float, peak: tuple[float, float],
                  radius: float, sign: float) -> float:
     """Extreme of a quadratic fitted to the raw deviations within ``radius`` of ``peak``
@@ -432,6 +478,8 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
     taken = np.zeros((n_th, n_x), dtype=bool)
     defects, members, suppressed = [], [], []
     point_cell = flat
+    order = np.argsort(flat, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n_th * n_x))])
     for kind, sign in (("excess", 1.0), ("missing", -1.0)):
         grow = sign * smoothed > grow_t
         seed = sign * smoothed > seed_t
@@ -441,12 +489,15 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
             region = np.zeros_like(grow)
             region[comp[:, 0], comp[:, 1]] = True
             core_area = float(np.sum(radius[region] * dth * dx))
+            core_points = np.isin(point_cell, np.nonzero(region.ravel())[0])
             region = _dilate(region, ~taken & ~(-sign * smoothed > grow_t), params.dilate_cells)
             cells_flat = np.nonzero(region.ravel())[0]
             in_region = np.isin(point_cell, cells_flat)
             pts_idx = idx_lat[in_region]
             r_cell = radius[region]
-            h_cell = np.where(has[region], mean_dev[region], smoothed[region])
+            cells = np.argwhere(region)
+            h_cell = _cell_heights(cells, th, xs, dev, order, starts, n_th, n_x, theta_c, x_c, r_ref,
+                                   np.where(has[region], mean_dev[region], smoothed[region]))
             area = float(np.sum(r_cell * dth * dx))
             r_in, r_out = r_cell, r_cell + h_cell
             dV = (r_out**2 - r_in**2) / 2 * dth * dx
@@ -459,8 +510,11 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
                                  np.sum(np.sin(theta_c[ti]) * m_r) / vol])
             k_peak = int(np.argmax(sign * np.where(region, smoothed, -np.inf * sign)))
             pk = (theta_c[k_peak // n_x], x_c[k_peak % n_x])
-            height = _peak_height(th, xs, dev, float(radius.ravel()[k_peak]), pk, params.peak_fit_radius_mm, sign)
-            frac_edge = float(near_edge[in_region].mean())
+            # The quadratic must see the cap of the defect only, not its flanks: the fit radius is
+            # capped at 0.4 of the footprint's equivalent radius.
+            fit_r = min(params.peak_fit_radius_mm, 0.4 * np.sqrt(core_area / np.pi))
+            height = _peak_height(th, xs, dev, float(radius.ravel()[k_peak]), pk, fit_r, sign)
+            frac_edge = float(near_edge[core_points].mean()) if core_points.any() else 0.0
             entry_region = {"kind": kind, "area_mm2": core_area, "max_height_mm": height, "n_points": int(pts_idx.shape[0]),
                             "centroid_mm": centroid, "near_sharp_edge_fraction": frac_edge}
             if frac_edge >= 0.5 and height < params.false_feature_max_height_mm:
@@ -482,7 +536,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
                 "integration_area_mm2": area,
                 "n_points": int(pts_idx.shape[0]),
                 "peak_mm": np.array([pk[1], peak_r * np.cos(pk[0]), peak_r * np.sin(pk[0])]),
-                "theta_range_rad": [float(theta_c[ti].min() - dth / 2), float(theta_c[ti].max() + dth / 2)],
+                "theta_range_rad": _circular_range(theta_c[np.unique(ti)], dth),
                 "x_range_mm": [float(x_c[xi].min() - dx / 2), float(x_c[xi].max() + dx / 2)],
                 "near_sharp_edge_fraction": frac_edge,
                 "point_cloud": f"defect_{len(defects) + 1:02d}.ply",
