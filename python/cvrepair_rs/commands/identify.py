@@ -1,7 +1,60 @@
-"""`cvrepair identify` (under construction)."""
+"""`cvrepair identify ARCHIVE --calibration calibration.json --cad part.stl --out DIR`."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from cvrepair_rs.commands._common import console, user_errors
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's command(s) to the CLI app."""
+    """Add the ``identify`` command to the CLI app."""
+
+    @app.command("identify")
+    def identify_cmd(
+        archive: Path = typer.Argument(..., help="scan archive (.h5) of the part to inspect"),
+        out: Path = typer.Option(..., "--out", help="output folder (defects.json, PLYs, PNG maps, height field)"),
+        calibration: Path | None = typer.Option(None, "--calibration", help="calibration.json (scanner and stage poses)"),
+        cad: Path | None = typer.Option(None, "--cad", help="CAD mesh in the part frame (.stl/.obj/.ply); default: the archive's part/cad"),
+        mounting: Path | None = typer.Option(None, "--mounting", help="prior T_stage_part0: 4x4 text file or JSON"),
+        allow_nominal: bool = typer.Option(False, "--allow-nominal", help="use the nominal scanner pose when the calibration lacks this mount"),
+        k_sigma: float = typer.Option(5.0, "--k-sigma", help="defect threshold in noise standard deviations of the map"),
+        min_area: float = typer.Option(2.0, "--min-area", help="smallest reported defect footprint, mm^2"),
+    ) -> None:
+        """Register the scanned part to its CAD model, map the signed deviation and write the
+        defects (part frame, mm) with figures and each defect's point cloud."""
+        with user_errors():
+            from cvrepair_rs.archive import read_scan
+            from cvrepair_rs.errors import InputError
+            from cvrepair_rs.identify import IdentifyParams, identify
+            from cvrepair_rs.io import read_json
+
+            scan = read_scan(archive)
+            calib = read_json(calibration, "calibration") if calibration is not None else None
+            if cad is None:
+                if not scan.cad:
+                    raise InputError(f"{archive}: the archive names no CAD file (part/cad is empty); pass --cad")
+                cad = archive.parent / scan.cad
+            from pydantic import ValidationError
+
+            from cvrepair_rs.errors import ConfigError
+
+            try:
+                params = IdentifyParams(k_sigma=k_sigma, min_area_mm2=min_area)
+            except ValidationError as exc:
+                raise ConfigError("; ".join(f"{e['loc'][0]}: {e['msg']} (got {e['input']!r})" for e in exc.errors())) from None
+            insp = identify(scan, calib, cad, params=params, mounting=mounting, allow_nominal=allow_nominal)
+            for msg in insp.warnings:
+                console.print(f"[yellow]warning[/]: {msg}", highlight=False)
+            insp.write(out)
+            reg = insp.registration
+            console.print(f"registration: rmse {reg['rmse']:.4f} mm, fitness {reg['fitness']:.3f}, "
+                          f"{'converged' if reg['converged'] else 'NOT converged'}; held: "
+                          f"{', '.join(h['kind'] for h in reg['held_directions']) or 'none'}", highlight=False)
+            for d in insp.defects:
+                c = ", ".join(f"{v:.2f}" for v in d["centroid_mm"])
+                console.print(f"defect {d['id']}: {d['kind']}, volume {d['volume_mm3']:.2f} mm^3, max height "
+                              f"{d['max_height_mm']:.3f} mm, area {d['area_mm2']:.1f} mm^2 at ({c}) mm", highlight=False)
+            console.print(f"{len(insp.defects)} defect(s); wrote {out}/defects.json", highlight=False)
