@@ -128,11 +128,23 @@ pub fn signed_distance(mesh: &Mesh, points: &[f64]) -> Result<SignedDistances> {
     let trust = Trust::new(mesh);
     let tm = &mesh.trimesh;
     let have_pseudo = tm.pseudo_normals_if_oriented().is_some();
+    // An upper bound on each distance (to the nearest vertex or face centroid, which lie on the
+    // surface) lets the BVH search prune everything farther away: far from the surface an
+    // unbounded best-first search otherwise visits a large part of the tree.
+    let mut anchors: Vec<[f64; 3]> = tm.vertices().iter().map(|v| [v.x, v.y, v.z]).collect();
+    anchors.extend(tm.indices().iter().map(|t| {
+        let (a, b, c) = (tm.vertices()[t[0] as usize], tm.vertices()[t[1] as usize], tm.vertices()[t[2] as usize]);
+        [(a.x + b.x + c.x) / 3.0, (a.y + b.y + c.y) / 3.0, (a.z + b.z + c.z) / 3.0]
+    }));
+    let bound_tree = crate::knn::KdTree::new(&anchors)?;
     let per_point: Vec<(f64, [f64; 3], [f64; 3], u32, bool)> = points
         .par_chunks_exact(3)
         .map(|q| {
             let p = Point3::new(q[0], q[1], q[2]);
-            let (proj, (tri_id, loc)) = tm.project_local_point_and_get_location(&p, false);
+            let (_, bound) = bound_tree.nearest(&[q[0], q[1], q[2]]);
+            let (proj, (tri_id, loc)) = tm
+                .project_local_point_and_get_location_with_max_dist(&p, false, bound * (1.0 + 1e-9) + 1e-12)
+                .unwrap_or_else(|| tm.project_local_point_and_get_location(&p, false));
             let tri = tm.indices()[tri_id as usize];
             let diff: Vector3<f64> = p - proj.point;
             let dist = diff.norm();

@@ -242,3 +242,4 @@ fn small_overlap_is_flagged_not_converged() {
     assert_eq!(r.stop_reason, StopReason::InsufficientOverlap);
 }
 
+
