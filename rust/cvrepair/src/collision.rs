@@ -76,6 +76,30 @@ pub struct Obstacle {
     pub pose: Isometry3<f64>,
 }
 
+impl Obstacle {
+    /// A box of half extents `half` (mm) at `pose` in `frame`.
+    pub fn cuboid(name: &str, half: [f64; 3], frame: ObstacleFrame, pose: Isometry3<f64>) -> Result<Self> {
+        if half.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(Error::input(format!("obstacle {name:?}: box half extents must be > 0 mm, got {half:?}")));
+        }
+        Ok(Obstacle { name: name.into(), shape: SharedShape::cuboid(half[0], half[1], half[2]), frame, pose })
+    }
+
+    /// A cylinder along its local y axis (half height, radius in mm) at `pose` in `frame`.
+    pub fn cylinder(name: &str, half_height: f64, radius: f64, frame: ObstacleFrame, pose: Isometry3<f64>) -> Result<Self> {
+        if !(half_height.is_finite() && half_height > 0.0 && radius.is_finite() && radius > 0.0) {
+            return Err(Error::input(format!("obstacle {name:?}: cylinder half height {half_height} and radius {radius} must be > 0 mm")));
+        }
+        Ok(Obstacle { name: name.into(), shape: SharedShape::new(Cylinder::new(half_height, radius)), frame, pose })
+    }
+
+    /// A triangle mesh (vertices mm, in the obstacle's local frame) at `pose` in `frame`.
+    pub fn mesh(name: &str, vertices: &[[f64; 3]], faces: &[[u32; 3]], frame: ObstacleFrame, pose: Isometry3<f64>) -> Result<Self> {
+        let m = crate::mesh::Mesh::new(vertices, faces).map_err(|e| Error::input(format!("obstacle {name:?}: {e}")))?;
+        Ok(Obstacle { name: name.into(), shape: SharedShape::new(m.trimesh), frame, pose })
+    }
+}
+
 /// Options of the check.
 #[derive(Debug, Clone, Copy)]
 pub struct CheckOptions {
@@ -341,7 +365,7 @@ pub fn check_path(
         }
         let axis_of = |phi: f64| Vector3::new(0.0, -phi.cos(), -phi.sin());
         let mut first: Option<Collision> = None;
-        let mut record = |c: Collision, first: &mut Option<Collision>| {
+        let record = |c: Collision, first: &mut Option<Collision>| {
             if first.as_ref().is_none_or(|f| c.depth > f.depth) {
                 *first = Some(c);
             }

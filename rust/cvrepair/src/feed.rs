@@ -195,6 +195,14 @@ fn b_upper(dq: &[f64; 3], l: &FeedLimits) -> f64 {
     ub
 }
 
+/// A decision variable of the discretised problem (grid index).
+#[derive(Clone, Copy)]
+enum Var {
+    B(usize),
+    C(usize),
+    D(usize),
+}
+
 /// Solve the time-optimal feed on `path` under `limits` (Verscheure's convex formulation, clarabel).
 ///
 /// Errors: [`Error::Input`] for bad limits or samples; [`Error::Planning`] when the limits make the
@@ -233,43 +241,67 @@ pub fn schedule(path: &PathSamples, limits: &FeedLimits) -> Result<FeedSchedule>
         )));
     }
 
-    // Reference scales (see module docs).
-    let v_ref = ub_mm.iter().cloned().fold(f64::INFINITY, f64::min).sqrt().max(1e-6).max(limits.v_start).max(limits.v_end);
+    // Reference scales (see module docs): the speed actually reachable (velocity limits, or
+    // accelerating over the whole path) and the smallest acceleration limit.
     let a_ref = limits.a_max.iter().cloned().fold(f64::INFINITY, f64::min);
+    let length = path.s[n - 1] - path.s[0];
+    let v_ub = ub_mm.iter().cloned().fold(f64::INFINITY, f64::min).sqrt();
+    let v_ref = v_ub.min((a_ref * length).sqrt()).max(limits.v_start).max(limits.v_end).max(1e-9);
     let len_unit = v_ref * v_ref / a_ref;
-    let time_unit = v_ref / a_ref;
     let ds = ds_mm / len_unit;
+    // Limits are tightened by a relative 1e-5 inside the solver so its last-digit infeasibility
+    // never shows as a violation of the user's limits (cost: 1e-5 of the cycle time).
+    const SHRINK: f64 = 1.0 - 1e-5;
     let kk = n - 1;
-    let ib = |k: usize| k;
-    let ic = |k: usize| n + k;
-    let id = |k: usize| 2 * n + k;
-    let nvar = 2 * n + kk;
-
+    let v2 = v_ref * v_ref;
+    // The boundary speeds are constants, not variables: with b_0 = 0 as a variable the cone
+    // c_0^2 <= b_0 would have no strictly feasible point (Slater fails) and the interior point
+    // method ends at "almost solved". Variables are interleaved per grid point (b_k, c_k, d_k) so
+    // the KKT matrix is banded even before ordering; d_0 goes last.
+    let (b_fix0, b_fix1) = (b_start / v2, b_end / v2);
+    let idx = |v: Var| -> Option<usize> {
+        match v {
+            Var::B(k) | Var::C(k) if k == 0 || k == kk => None,
+            Var::B(k) => Some(3 * (k - 1)),
+            Var::C(k) => Some(3 * (k - 1) + 1),
+            Var::D(0) => Some(3 * (kk - 1)),
+            Var::D(k) => Some(3 * (k - 1) + 2),
+        }
+    };
+    let fixed = |v: Var| -> f64 {
+        match v {
+            Var::B(0) => b_fix0,
+            Var::B(_) => b_fix1,
+            Var::C(0) => b_fix0.sqrt(),
+            Var::C(_) => b_fix1.sqrt(),
+            Var::D(_) => 0.0,
+        }
+    };
+    let nvar = 3 * (kk - 1) + 1;
     let mut rows_i: Vec<usize> = Vec::with_capacity(20 * n);
     let mut cols_j: Vec<usize> = Vec::with_capacity(20 * n);
     let mut vals: Vec<f64> = Vec::with_capacity(20 * n);
     let mut rhs: Vec<f64> = Vec::with_capacity(12 * n);
-    let push = |r: usize, c: usize, v: f64, ri: &mut Vec<usize>, cj: &mut Vec<usize>, vv: &mut Vec<f64>| {
-        if v != 0.0 {
-            ri.push(r);
-            cj.push(c);
-            vv.push(v);
+    // Add `coef * var` to row `row` of A (whose rhs entry already exists).
+    let mut add = |row: usize, v: Var, coef: f64, rhs: &mut Vec<f64>| {
+        if coef == 0.0 {
+            return;
+        }
+        match idx(v) {
+            Some(c) => {
+                rows_i.push(row);
+                cols_j.push(c);
+                vals.push(coef);
+            }
+            None => rhs[row] -= coef * fixed(v),
         }
     };
     let mut cones: Vec<SupportedConeT<f64>> = Vec::new();
-    // Equalities: boundary speeds.
-    let v2 = v_ref * v_ref;
-    push(0, ib(0), 1.0, &mut rows_i, &mut cols_j, &mut vals);
-    rhs.push(b_start / v2);
-    push(1, ib(kk), 1.0, &mut rows_i, &mut cols_j, &mut vals);
-    rhs.push(b_end / v2);
-    cones.push(SupportedConeT::ZeroConeT(2));
     // Linear inequalities: velocity/feed upper bounds, then accelerations.
-    let mut row = 2usize;
-    let lin_start = row;
+    let mut row = 0usize;
     for k in 1..kk {
-        push(row, ib(k), 1.0, &mut rows_i, &mut cols_j, &mut vals);
-        rhs.push(ub_mm[k] / v2);
+        rhs.push(SHRINK * SHRINK * ub_mm[k] / v2);
+        add(row, Var::B(k), 1.0, &mut rhs);
         row += 1;
     }
     for k in 0..=kk {
@@ -278,69 +310,66 @@ pub fn schedule(path: &PathSamples, limits: &FeedLimits) -> Result<FeedSchedule>
         for i in 0..3 {
             let d1 = path.dq[k][i];
             let d2 = path.ddq[k][i] * len_unit;
-            let amax = limits.a_max[i] / a_ref;
+            let amax = SHRINK * limits.a_max[i] / a_ref;
             // q' (b_{k1} - b_{k0}) / (2 ds) + q'' b_k  in [-amax, amax]
-            let mut coeff = [(ib(k1), d1 / (2.0 * ds)), (ib(k0), -d1 / (2.0 * ds)), (ib(k), d2)];
-            if k0 == k {
-                coeff[1].1 += d2;
-                coeff[2].1 = 0.0;
+            let (mut c0, mut c1) = (-d1 / (2.0 * ds), d1 / (2.0 * ds));
+            if k == k0 {
+                c0 += d2;
             } else {
-                coeff[0].1 += d2;
-                coeff[2].1 = 0.0;
+                c1 += d2;
             }
-            if coeff.iter().all(|c| c.1.abs() < 1e-14) {
+            if c0.abs() < 1e-14 && c1.abs() < 1e-14 {
                 continue;
             }
             for sign in [1.0, -1.0] {
-                for &(c, v) in &coeff {
-                    push(row, c, sign * v, &mut rows_i, &mut cols_j, &mut vals);
-                }
                 rhs.push(amax);
+                add(row, Var::B(k0), sign * c0, &mut rhs);
+                add(row, Var::B(k1), sign * c1, &mut rhs);
                 row += 1;
             }
         }
     }
-    cones.push(SupportedConeT::NonnegativeConeT(row - lin_start));
-    // c_k^2 <= b_k.
-    for k in 0..n {
-        push(row, ib(k), -1.0, &mut rows_i, &mut cols_j, &mut vals);
-        rhs.push(1.0);
-        push(row + 1, ib(k), -1.0, &mut rows_i, &mut cols_j, &mut vals);
-        rhs.push(-1.0);
-        push(row + 2, ic(k), -2.0, &mut rows_i, &mut cols_j, &mut vals);
-        rhs.push(0.0);
+    cones.push(SupportedConeT::NonnegativeConeT(row));
+    // c_k^2 <= b_k for the interior points.
+    for k in 1..kk {
+        rhs.extend_from_slice(&[1.0, -1.0, 0.0]);
+        add(row, Var::B(k), -1.0, &mut rhs);
+        add(row + 1, Var::B(k), -1.0, &mut rhs);
+        add(row + 2, Var::C(k), -2.0, &mut rhs);
         row += 3;
         cones.push(SupportedConeT::SecondOrderConeT(3));
     }
     // d_k (c_k + c_{k+1}) >= 1.
     for k in 0..kk {
-        for (c, v) in [(id(k), -1.0), (ic(k), -1.0), (ic(k + 1), -1.0)] {
-            push(row, c, v, &mut rows_i, &mut cols_j, &mut vals);
+        rhs.extend_from_slice(&[0.0, 0.0, 2.0]);
+        for (v, c) in [(Var::D(k), -1.0), (Var::C(k), -1.0), (Var::C(k + 1), -1.0)] {
+            add(row, v, c, &mut rhs);
         }
-        rhs.push(0.0);
-        for (c, v) in [(id(k), -1.0), (ic(k), 1.0), (ic(k + 1), 1.0)] {
-            push(row + 1, c, v, &mut rows_i, &mut cols_j, &mut vals);
+        for (v, c) in [(Var::D(k), -1.0), (Var::C(k), 1.0), (Var::C(k + 1), 1.0)] {
+            add(row + 1, v, c, &mut rhs);
         }
-        rhs.push(0.0);
-        rhs.push(2.0);
         row += 3;
         cones.push(SupportedConeT::SecondOrderConeT(3));
     }
     let nrow = row;
+    drop(add);
     let a_mat = CscMatrix::new_from_triplets(nrow, nvar, rows_i, cols_j, vals);
     let p_mat = CscMatrix::zeros((nvar, nvar));
     // Objective normalised by a rough time estimate so its terms are O(1 / K).
-    let t_est = (path.s[kk] - path.s[0]) / len_unit;
+    let s_tot = length / len_unit;
+    let t_est = if s_tot >= 1.0 { s_tot + 1.0 } else { 2.0 * s_tot.sqrt() };
     let mut q = vec![0.0; nvar];
     for k in 0..kk {
-        q[id(k)] = 2.0 * ds / t_est.max(1e-12);
+        if let Some(c) = idx(Var::D(k)) {
+            q[c] = 2.0 * ds / t_est.max(1e-12);
+        }
     }
     let settings = DefaultSettings::<f64> {
-        verbose: false,
+        verbose: std::env::var_os("CVREPAIR_CLARABEL_VERBOSE").is_some(),
         max_iter: 100,
-        tol_gap_abs: 1e-9,
-        tol_gap_rel: 1e-9,
-        tol_feas: 1e-9,
+        tol_gap_abs: 1e-8,
+        tol_gap_rel: 1e-8,
+        tol_feas: 1e-8,
         presolve_enable: false,
         ..DefaultSettings::default()
     };
@@ -364,7 +393,12 @@ pub fn schedule(path: &PathSamples, limits: &FeedLimits) -> Result<FeedSchedule>
             )))
         }
     }
-    let b: Vec<f64> = (0..n).map(|k| (sol.x[ib(k)] * v2).clamp(0.0, ub_mm[k])).collect();
+    let b: Vec<f64> = (0..n)
+        .map(|k| match idx(Var::B(k)) {
+            Some(c) => (sol.x[c] * v2).clamp(0.0, ub_mm[k]),
+            None => fixed(Var::B(k)) * v2,
+        })
+        .collect();
     let speed: Vec<f64> = b.iter().map(|v| v.sqrt()).collect();
     let accel: Vec<f64> = (0..kk).map(|k| (b[k + 1] - b[k]) / (2.0 * ds_mm)).collect();
     let mut time = vec![0.0; n];
@@ -378,7 +412,6 @@ pub fn schedule(path: &PathSamples, limits: &FeedLimits) -> Result<FeedSchedule>
         }
         time[k + 1] = time[k] + 2.0 * ds_mm / denom;
     }
-    let _ = time_unit;
     let sched = FeedSchedule {
         s: path.s.clone(),
         total_time: time[kk],

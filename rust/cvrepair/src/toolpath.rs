@@ -833,6 +833,39 @@ fn make_links(passes: &[Pass], safe: f64, p: &PathParams) -> Vec<Link> {
     links
 }
 
+/// Nominal radius of a turned CAD mesh (part frame) at every cell of `grid`: a ray from radius
+/// `r_max` straight toward the axis, first surface hit. Errors name the first cell whose ray
+/// misses the mesh (the grid extends beyond the part).
+pub fn nominal_radius_grid(mesh: &crate::mesh::Mesh, grid: &CylGrid, r_max: f64) -> Result<Vec<f64>> {
+    use parry3d_f64::query::{Ray, RayCast};
+    grid.validate()?;
+    if !(r_max.is_finite() && r_max > 0.0) {
+        return Err(Error::input(format!("nominal_radius_grid: r_max = {r_max} mm must be > 0")));
+    }
+    let out: Vec<Option<f64>> = (0..grid.len())
+        .into_par_iter()
+        .map(|k| {
+            let (j, i) = (k / grid.n_x, k % grid.n_x);
+            let (phi, x) = (grid.phi(j), grid.x(i));
+            let (s, c) = phi.sin_cos();
+            let ray = Ray::new(nalgebra::Point3::new(x, r_max * c, r_max * s), Vector3::new(0.0, -c, -s));
+            mesh.trimesh.cast_local_ray(&ray, r_max, false).map(|t| r_max - t)
+        })
+        .collect();
+    out.iter()
+        .enumerate()
+        .map(|(k, v)| {
+            v.ok_or_else(|| {
+                Error::Geometry(format!(
+                    "nominal_radius_grid: the radial ray at phi = {:.4} rad, x = {:.3} mm misses the CAD mesh; the defect grid extends beyond the part",
+                    grid.phi(k / grid.n_x),
+                    grid.x(k % grid.n_x)
+                ))
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
