@@ -395,7 +395,7 @@ fn obstacle_from(d: &Bound<'_, PyDict>) -> PyResult<Obstacle> {
 /// spindle_length)` mm. Returns dict: `moves`, `queries`, `collision` (None or dict with
 /// `move_index`, `move`, `body`, `obstacle`, `depth_mm`, `point_mm`, `message`).
 #[pyfunction]
-#[pyo3(signature = (path, cad, obstacles, T_table_stage, T_stage_part0, tool, *, gouge_tol_mm=0.01, sampling_step_mm=0.5))]
+#[pyo3(signature = (path, cad, obstacles, T_table_stage, T_stage_part0, tool, *, gouge_tol_mm=0.01, sampling_step_mm=0.5, cutter_part_gap_mm=0.5))]
 #[allow(clippy::too_many_arguments, non_snake_case)]
 fn check_collisions<'py>(
     py: Python<'py>,
@@ -407,6 +407,7 @@ fn check_collisions<'py>(
     tool: (f64, f64, f64, f64),
     gouge_tol_mm: f64,
     sampling_step_mm: f64,
+    cutter_part_gap_mm: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let obs: Vec<Obstacle> = obstacles.iter().map(obstacle_from).collect::<PyResult<_>>()?;
     let t_ts = mat4(&T_table_stage, "T_table_stage")?;
@@ -420,7 +421,7 @@ fn check_collisions<'py>(
         spindle_radius: tool.2,
         spindle_length: tool.3,
     };
-    let opts = CheckOptions { gouge_tol: gouge_tol_mm, sampling_step: sampling_step_mm };
+    let opts = CheckOptions { gouge_tol: gouge_tol_mm, sampling_step: sampling_step_mm, cutter_part_gap: cutter_part_gap_mm };
     let cad_mesh = cad.map(|m| &m.inner.trimesh);
     let rep = run_detached(py, "check_collisions", || {
         collision::check_path(&path.path, &path.hf, &assembly, cad_mesh, &obs, &t_ts, &t_sp, &opts)

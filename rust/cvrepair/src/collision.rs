@@ -107,11 +107,16 @@ pub struct CheckOptions {
     pub gouge_tol: f64,
     /// Largest motion of any tool point between link samples (mm).
     pub sampling_step: f64,
+    /// The cutter is cast against the CAD shifted back along its axis by this much (mm, >=
+    /// `gouge_tol`): penetrations shallower than it are the gouge check's job (exact envelope on
+    /// the height field), so the near-contact of the finishing pass does not make parry test
+    /// every triangle under the cutter; deeper ones and side contacts are collisions.
+    pub cutter_part_gap: f64,
 }
 
 impl Default for CheckOptions {
     fn default() -> Self {
-        CheckOptions { gouge_tol: 0.01, sampling_step: 0.5 }
+        CheckOptions { gouge_tol: 0.01, sampling_step: 0.5, cutter_part_gap: 0.5 }
     }
 }
 
@@ -185,6 +190,32 @@ fn tool_bodies(t: &ToolAssembly) -> Result<Vec<(&'static str, SharedShape, f64, 
             false,
         ),
     ])
+}
+
+/// The same bodies grown by `margin` in every direction (a superset of the Minkowski sum with a
+/// ball of that radius), for the sampled "distance >= margin" test as one intersection test.
+fn inflated_bodies(t: &ToolAssembly, margin: f64) -> Result<Vec<(&'static str, SharedShape, f64, bool)>> {
+    let grown = ToolAssembly {
+        cutter_radius: t.cutter_radius + margin,
+        flute_length: t.flute_length + 2.0 * margin,
+        holder_radius: t.holder_radius + margin,
+        holder_length: t.holder_length + 2.0 * margin,
+        spindle_radius: t.spindle_radius + margin,
+        spindle_length: t.spindle_length + 2.0 * margin,
+        ..*t
+    };
+    // Same centres as the originals: shift each offset back by the margin added below it.
+    Ok(tool_bodies(&grown)?
+        .into_iter()
+        .map(|(n, s, off, c)| {
+            let below = match n {
+                "cutter" => margin,
+                "holder" => 3.0 * margin,
+                _ => 5.0 * margin,
+            };
+            (n, s, off - below, c)
+        })
+        .collect())
 }
 
 /// Pose of a body whose centre is `offset` behind the tip along the tool axis `axis`
@@ -319,6 +350,7 @@ pub fn check_path(
     opts: &CheckOptions,
 ) -> Result<CollisionReport> {
     let bodies = tool_bodies(tool)?;
+    let grown = inflated_bodies(tool, 0.5 * opts.sampling_step)?;
     let t_ts = isometry_from(t_table_stage, "T_table_stage")?;
     let t_sp0 = isometry_from(t_stage_part0, "T_stage_part0")?;
     if !(opts.sampling_step.is_finite() && opts.sampling_step > 0.0 && opts.gouge_tol.is_finite() && opts.gouge_tol >= 0.0) {
@@ -378,7 +410,7 @@ pub fn check_path(
                     if *is_cutter && *okind == 1 {
                         continue; // cutting the stock is the job
                     }
-                    let shift = if *is_cutter && *okind == 0 { opts.gouge_tol } else { 0.0 };
+                    let shift = if *is_cutter && *okind == 0 { opts.gouge_tol.max(opts.cutter_part_gap) } else { 0.0 };
                     let pa = body_pose(&m.a, &axis, offset + shift);
                     // AABB sweep prefilter.
                     let aabb_a = shape.compute_aabb(&pa);
@@ -433,9 +465,11 @@ pub fn check_path(
                 let tip = m.a + (m.b - m.a) * t;
                 let axis = axis_of(m.axis_phi.0 + t * (m.axis_phi.1 - m.axis_phi.0));
                 let theta = m.theta.0 + t * (m.theta.1 - m.theta.0);
-                for (bname, shape, offset, is_cutter) in &bodies {
+                for (bi, (bname, shape, offset, is_cutter)) in bodies.iter().enumerate() {
                     let pose = body_pose(&tip, &axis, *offset);
-                    let aabb = shape.compute_aabb(&pose).loosened(margin);
+                    let (_, big, big_off, _) = &grown[bi];
+                    let big_pose = body_pose(&tip, &axis, *big_off);
+                    let aabb = big.compute_aabb(&big_pose);
                     for o in fixed.iter() {
                         let (oname, oshape, okind) = (o.0, o.1, o.2);
                         if *is_cutter && okind == 1 {
@@ -455,8 +489,8 @@ pub fn check_path(
                             continue;
                         }
                         counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        let d = query::distance(&pose, shape.0.as_ref(), &opose, oshape).unwrap_or(f64::INFINITY);
-                        if d < margin {
+                        let near = query::intersection_test(&big_pose, big.0.as_ref(), &opose, oshape).unwrap_or(true);
+                        if near {
                             let (depth, point) = match query::contact(&pose, shape.0.as_ref(), &opose, oshape, margin) {
                                 Ok(Some(c)) => ((-c.dist).max(0.0), c.point1),
                                 _ => (0.0, Point3::from(tip)),
@@ -568,12 +602,12 @@ mod tests {
         let hf = blob();
         let cutter = Cutter { kind: CutterKind::Flat, radius: 6.35, flute_length: 20.0 };
         let mut path = generate(&hf, &cutter, &PathParams::default()).unwrap();
-        // Push one finishing pass 0.2 mm into the part.
+        // Push one finishing pass 1 mm into the part (deeper than the cutter-part gap).
         let k = path.passes.iter().position(|p| p.finishing).unwrap();
         let ax = path.passes[k].axis;
         for q in path.passes[k].points.iter_mut() {
             for i in 0..3 {
-                q[i] += 0.2 * ax[i];
+                q[i] += 1.0 * ax[i];
             }
         }
         let cad = pipe(25.0, 0.0, 150.0, 512);
@@ -582,8 +616,8 @@ mod tests {
         let c = rep.first.expect("gouge must be found");
         assert_eq!(c.body, "cutter");
         assert!(c.obstacle.contains("CAD"));
-        // The first contact is on the lead-in arc as it descends to 0.2 mm below nominal.
-        assert!(c.depth > 0.01 && c.depth < 0.2 + 0.02, "{}", c.describe());
+        // The first contact is on the lead-in arc as it descends to 1 mm below nominal.
+        assert!(c.depth > 0.5 && c.depth < 1.0 + 0.02, "{}", c.describe());
         assert!(c.move_desc.contains("finishing"), "{}", c.describe());
     }
 }
