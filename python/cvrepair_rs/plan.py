@@ -585,9 +585,12 @@ def _links(core: Any, frames: CellFrames, p: PlanParams) -> tuple[list[dict[str,
             lin = float(np.linalg.norm(pts_R[k + 1] - pts_R[k]))
             rot = abs(float(th[k + 1] - th[k])) / p.stage_speed_rad_s
             seg_t[k] = max(_trapezoid_time(lin, p.rapid_mm_s, a_min) if len(seg_t) <= 3 else lin / p.rapid_mm_s, rot)
-        # Acceleration of a multi-segment link is charged once.
-        extra = p.rapid_mm_s / a_min if len(seg_t) > 3 else 0.0
-        t = float(seg_t.sum() + extra)
+        # A multi-segment link accelerates once and brakes once: v / a extra, split between its
+        # first and last segments so the TCP timeline carries it too.
+        if len(seg_t) > 3:
+            seg_t[0] += 0.5 * p.rapid_mm_s / a_min
+            seg_t[-1] += 0.5 * p.rapid_mm_s / a_min
+        t = float(seg_t.sum())
         total += t
         T0 = frames.T_robot_part(th[0])
         out.append({**link, "points_R_mm": pts_R, "axes_R": axes_R, "segment_time_s": seg_t, "time_s": t,
