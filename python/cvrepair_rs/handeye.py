@@ -1,0 +1,601 @@
+"""Eye-to-hand calibration (O.4): marker holes in a scan -> ``T_robot_table``.
+
+The robot drilled each marker hole at a known stage reading ``theta_i`` with its tool centre at
+the commanded robot-frame position ``c_R_i`` (``markers.csv``, CONVENTIONS). A point fixed in
+the part that lies at ``c_T`` in the table frame at stage reading ``theta_i`` is
+``c_T = T_table_stage @ Rx(theta_i) @ c_S0``, where ``c_S0`` is its position in the part-fixed
+frame that coincides with the stage frame at theta = 0 (the part's own mounting ``T_stage_part0``
+cancels, so it need not be known). We therefore
+
+1. reconstruct the scan into S0 (``T_stage_part0 = I``) with the calibrated laser and stage poses;
+2. fit the part's cylinder robustly and unwrap the cloud to (axial s, arc, height h);
+3. find each hole as a connected cavity (h below the surface) and locate its rim: along each
+   profile and between neighbouring profiles, the surface-to-floor transitions are interpolated
+   to half the hole depth, which places the rim to a fraction of the scanner's x pitch; the rim
+   is an exact circle in the tangent coordinates (s, R sin(dphi)), fitted geometrically with
+   Tukey weights;
+4. reject partial (rim seen over less than ``min_rim_coverage_deg``), occluded (too few rim
+   points) and spiky (rim residual or radius off) holes, saying which and why;
+5. match holes to CSV markers by RANSAC on rigid-distance consistency, then solve ``T_robot_table``
+   by Umeyama/Kabsch with iteratively reweighted (Huber) residuals and outlier rejection;
+6. report per-marker residuals, RMS, max and leave-one-out prediction errors.
+
+Lengths mm, angles rad (``_deg`` names in degrees).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cvrepair_rs.errors import CalibrationError, InputError
+from cvrepair_rs.frames import Rx, check_transform, rotation_angle_deg
+
+MARKER_COLUMNS = ("marker_id", "x_mm", "y_mm", "z_mm", "theta_rad")
+
+
+class HandEyeParams(BaseModel):
+    """Parameters of marker detection and the robust rigid fit (mm, deg where named)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    hole_depth_threshold_mm: float = Field(0.8, gt=0, description="points this far below the surface are inside a hole")
+    surface_tol_mm: float = Field(0.4, gt=0, description="points this close to the surface are on it")
+    cluster_cell_mm: float = Field(1.2, gt=0, description="cell of the cavity clustering grid")
+    min_hole_points: int = Field(6, ge=3, description="smallest cavity (points) considered a hole")
+    min_rim_points: int = Field(10, ge=5, description="fewer rim crossings: occluded")
+    min_rim_coverage_deg: float = Field(240.0, gt=0, le=360, description="surface around the rim must be seen over this much of the circle")
+    hole_diameter_mm: float | None = Field(None, gt=0, description="drill diameter (known: it drilled the holes); None = estimate "
+                                           "the common rim radius by maximum evidence (slower, less accurate)")
+    match_tol_mm: float = Field(2.5, gt=0, description="hole-marker distance accepted as a match")
+    huber_k: float = Field(1.345, gt=0, description="Huber constant in robust standard deviations")
+    outlier_k: float = Field(3.5, gt=0, description="reject residuals beyond this many robust standard deviations")
+    outlier_floor_mm: float = Field(0.5, ge=0, description="never reject a residual below this")
+    collinear_ratio: float = Field(0.02, gt=0, description="second/first singular value below this: collinear markers")
+    hole_walls: Literal["parallel", "radial"] = Field(
+        "parallel", description="hole wall geometry: 'parallel' to the hole axis (a drilled hole) or 'radial' planes "
+        "through the part axis (a hole cut as a radial height field, as the simulator makes them)")
+    max_mislabelled_fraction: float = Field(0.08, gt=0, lt=1, description="more samples off a round rim: spiky")
+    max_centre_std_mm: float = Field(0.5, gt=0, description="posterior centre std above this: ill-constrained hole")
+
+
+# ----------------------------------------------------------------------------------- markers CSV
+def read_markers_csv(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Read ``markers.csv`` (CONVENTIONS): ``marker_id,x_mm,y_mm,z_mm,theta_rad``. Returns ``ids``
+    (n,) int, ``c_R`` (n, 3) mm (robot frame), ``theta`` (n,) rad. Errors name the file, the
+    row and the column."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{p}: marker file not found") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}: marker file is not UTF-8 text ({exc})") from None
+    rows = list(csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")))
+    if not rows:
+        raise InputError(f"{p}: marker file is empty; expected the header {','.join(MARKER_COLUMNS)}")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in MARKER_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"{p}: missing column(s) {missing}; expected the header {','.join(MARKER_COLUMNS)} (got {header})")
+    col = {c: header.index(c) for c in MARKER_COLUMNS}
+    ids, pts, th = [], [], []
+    for r, row in enumerate(rows[1:], start=2):
+        try:
+            ids.append(int(row[col["marker_id"]]))
+            vals = [float(row[col[c]]) for c in ("x_mm", "y_mm", "z_mm", "theta_rad")]
+        except (ValueError, IndexError):
+            raise InputError(f"{p}: line {r}: expected an integer marker_id and numbers in x_mm,y_mm,z_mm,theta_rad, got {row}") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise InputError(f"{p}: line {r}: non-finite value in {row}")
+        pts.append(vals[:3])
+        th.append(vals[3])
+    ids_a = np.array(ids, dtype=np.int64)
+    uniq, counts = np.unique(ids_a, return_counts=True)
+    if np.any(counts > 1):
+        raise InputError(f"{p}: duplicated marker_id(s) {uniq[counts > 1].tolist()}; each marker must appear once")
+    return {"ids": ids_a, "c_R": np.array(pts, dtype=np.float64).reshape(-1, 3), "theta": np.array(th, dtype=np.float64)}
+
+
+def check_marker_geometry(c: np.ndarray, what: str, collinear_ratio: float = 0.02) -> None:
+    """Refuse fewer than 3 markers or (nearly) collinear ones: the rotation about their line
+    would be undetermined."""
+    if len(c) < 3:
+        raise CalibrationError(f"{what}: {len(c)} marker(s); at least 3 non-collinear markers are needed for T_robot_table")
+    sv = np.linalg.svd(c - c.mean(axis=0), compute_uv=False)
+    if sv[0] <= 0 or sv[1] / sv[0] < collinear_ratio:
+        raise CalibrationError(f"{what}: the markers are (nearly) collinear (singular values {np.round(sv, 4).tolist()} mm); "
+                               "the rotation about their line is undetermined; spread them over the part")
+
+
+# ----------------------------------------------------------------------------------- rigid fit
+def umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Weighted least-squares rigid transform (no scale) with ``dst ~ R src + t`` (Kabsch /
+    Umeyama 1991, with the reflection guard). Returns 4x4 ``T_dst_src``."""
+    w = np.ones(len(src)) if w is None else np.asarray(w, float)
+    ws = w / w.sum()
+    mu_s, mu_d = ws @ src, ws @ dst
+    H = ((src - mu_s) * ws[:, None]).T @ (dst - mu_d)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = mu_d - R @ mu_s
+    return T
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def robust_rigid_fit(src: np.ndarray, dst: np.ndarray, params: HandEyeParams | None = None) -> dict[str, Any]:
+    """Rigid ``dst ~ T src`` by IRLS (Huber weights on residual norms, robust sigma from the
+    MAD) with outlier rejection; returns ``T``, ``inliers`` (bool mask), ``residuals`` (all, mm),
+    ``weights``, ``sigma``."""
+    p = params or HandEyeParams()
+    n = len(src)
+    inl = np.ones(n, dtype=bool)
+    T = umeyama(src, dst)
+    sigma = 0.0
+    w = np.ones(n)
+    for _outer in range(5):
+        for _ in range(20):
+            res = np.linalg.norm(_apply(T, src) - dst, axis=1)
+            sigma = max(1.4826 * float(np.median(res[inl])), 1e-6)
+            k = p.huber_k * sigma
+            w = np.where(res <= k, 1.0, k / np.maximum(res, 1e-12)) * inl
+            T_new = umeyama(src[inl], dst[inl], w[inl])
+            if np.abs(T_new - T).max() < 1e-12:
+                T = T_new
+                break
+            T = T_new
+        res = np.linalg.norm(_apply(T, src) - dst, axis=1)
+        new_inl = res <= max(p.outlier_k * sigma, p.outlier_floor_mm)
+        if new_inl.sum() < 3:
+            break
+        if np.array_equal(new_inl, inl):
+            break
+        inl = new_inl
+    res = np.linalg.norm(_apply(T, src) - dst, axis=1)
+    return {"T": T, "inliers": inl, "residuals": res, "weights": w, "sigma": sigma}
+
+
+# ----------------------------------------------------------------------------------- detection
+def _fit_cylinder(P: np.ndarray, iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust cylinder about an axis near +x: point on the axis at x = 0, unit direction,
+    radius. Gauss-Newton with Tukey weights (holes and spikes get weight 0)."""
+    y0, z0 = 0.0, 0.0
+    ay, az = 0.0, 0.0
+    r = float(np.median(np.hypot(P[:, 1], P[:, 2])))
+    scale = 1.0
+    for _ in range(iters):
+        c = np.array([0.0, y0, z0])
+        u = np.array([1.0, ay, az]) / math.sqrt(1 + ay * ay + az * az)
+        d = P - c
+        perp = d - np.outer(d @ u, u)
+        rad = np.linalg.norm(perp, axis=1)
+        res = rad - r
+        scale = max(1.4826 * float(np.median(np.abs(res))), 0.02)
+        t = res / (4.685 * scale)
+        w = np.where(np.abs(t) < 1, (1 - t * t) ** 2, 0.0)
+        nrm = perp / np.maximum(rad, 1e-12)[:, None]
+        x = P[:, 0]
+        # d(rad)/d(params): moving the axis point by (0, dy, dz) changes rad by -n.(0,dy,dz);
+        # tilting by (day, daz) at height x moves the axis point there by x (0, day, daz).
+        J = np.stack([-nrm[:, 1], -nrm[:, 2], -nrm[:, 1] * x, -nrm[:, 2] * x, -np.ones(len(P))], axis=1)
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * res)
+        step = np.linalg.solve(A + 1e-9 * np.eye(5), -g)
+        y0, z0, ay, az, r = y0 + step[0], z0 + step[1], ay + step[2], az + step[3], r + step[4]
+        if np.abs(step).max() < 1e-9:
+            break
+    u = np.array([1.0, ay, az]) / math.sqrt(1 + ay * ay + az * az)
+    return np.array([0.0, y0, z0]), u, float(r)
+
+
+def _cylinder_frame(u: np.ndarray) -> np.ndarray:
+    """Rotation whose columns are (u, e1, e2): u the axis, e1 ~ +y, e2 = u x e1."""
+    e1 = np.array([0.0, 1.0, 0.0]) - u[1] * u
+    e1 /= np.linalg.norm(e1)
+    return np.stack([u, e1, np.cross(u, e1)], axis=1)
+
+
+def _circle_fit(pts: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Geometric circle fit (Kasa start, Gauss-Newton with Tukey weights). Returns centre,
+    radius and the residuals."""
+    x, y = pts[:, 0], pts[:, 1]
+    A = np.stack([x, y, np.ones_like(x)], 1)
+    sol, *_ = np.linalg.lstsq(A, x * x + y * y, rcond=None)
+    c = np.array([sol[0] / 2, sol[1] / 2])
+    r = math.sqrt(max(sol[2] + c @ c, 1e-12))
+    w = np.ones(len(pts))
+    for _ in range(30):
+        d = pts - c
+        dist = np.linalg.norm(d, axis=1)
+        res = dist - r
+        s = max(1.4826 * float(np.median(np.abs(res))), 0.03)
+        t = res / (4.685 * s)
+        w = np.where(np.abs(t) < 1, (1 - t * t) ** 2, 0.0)
+        J = np.column_stack([-d / np.maximum(dist, 1e-12)[:, None], -np.ones(len(pts))])
+        H = J.T @ (J * w[:, None])
+        step = np.linalg.solve(H + 1e-12 * np.eye(3), -(J.T @ (w * res)))
+        c, r = c + step[:2], r + step[2]
+        if np.abs(step).max() < 1e-10:
+            break
+    return c, float(r), np.linalg.norm(pts - c, axis=1) - r
+
+
+def _clusters(ij: np.ndarray) -> np.ndarray:
+    """Connected components (8-neighbourhood) of integer grid cells; returns a label per row."""
+    cells: dict[tuple[int, int], int] = {}
+    keys = list(map(tuple, ij))
+    for k in keys:
+        cells.setdefault(k, -1)
+    lab = 0
+    for start in cells:
+        if cells[start] >= 0:
+            continue
+        stack = [start]
+        cells[start] = lab
+        while stack:
+            a, b = stack.pop()
+            for da in (-1, 0, 1):
+                for db in (-1, 0, 1):
+                    nb = (a + da, b + db)
+                    if nb in cells and cells[nb] < 0:
+                        cells[nb] = lab
+                        stack.append(nb)
+        lab += 1
+    return np.array([cells[k] for k in keys], dtype=np.int64)
+
+
+def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, Any]:
+    """Find drilled holes in a reconstructed cloud (S0 frame; needs ``profile`` and ``index``
+    provenance). Returns ``holes`` (list of dicts: ``centre_S0`` (3,), ``status`` "ok" or
+    "rejected", ``reason``, ``n_rim``, ``rim_rms_mm``, ``radius_mm``, ``coverage_deg``,
+    ``axial_mm``, ``arc_mm``) and the fitted cylinder."""
+    p = params or HandEyeParams()
+    P = np.asarray(cloud.points, float)
+    c0, u, r = _fit_cylinder(P)
+    Rf = _cylinder_frame(u)
+    L = (P - c0) @ Rf  # (s, e1, e2) coordinates
+    s, phi = L[:, 0], np.arctan2(L[:, 2], L[:, 1])
+    rho = np.hypot(L[:, 1], L[:, 2])
+    h = rho - r
+    deep = h < -p.hole_depth_threshold_mm
+    holes: list[dict[str, Any]] = []
+    if deep.sum() < p.min_hole_points:
+        return {"holes": holes, "cylinder": {"point": c0, "axis": u, "radius_mm": r}}
+    # Cluster the cavity points on the unwrapped surface (the seam at phi = +-pi is handled by
+    # clustering twice with the seam moved and keeping the partition that splits less).
+    idx = np.flatnonzero(deep)
+    best_labels = None
+    for shift in (0.0, math.pi):
+        ph = (phi[idx] + shift + math.pi) % (2 * math.pi) - math.pi
+        ij = np.stack([np.floor(s[idx] / p.cluster_cell_mm), np.floor(ph * r / p.cluster_cell_mm)], 1).astype(np.int64)
+        labels = _clusters(ij)
+        if best_labels is None or labels.max() < best_labels.max():
+            best_labels = labels
+    labels = best_labels
+    prof = np.asarray(cloud.profile)
+    pix = np.asarray(cloud.index)
+    s_lo, s_hi = np.quantile(s, [0.001, 0.999])
+    # Neighbour lookup by (profile, pixel) for the rim transitions.
+    order = np.lexsort((pix, prof))
+    key = prof.astype(np.int64) * 1_000_000 + pix.astype(np.int64)
+    skey = key[order]
+    for lab in range(labels.max() + 1):
+        members = idx[labels == lab]
+        if len(members) < p.min_hole_points:
+            continue
+        phc = math.atan2(np.sin(phi[members]).mean(), np.cos(phi[members]).mean())
+        sc = float(s[members].mean())
+        floor = float(np.median(h[members]))
+        level = 0.5 * floor
+        # Coordinates across the (radial) hole axis: (s, rho sin(dphi)), rho each point's own
+        # radius, so floor points are not pushed outward by R / (R - depth).
+        dphi = (phi - phc + math.pi) % (2 * math.pi) - math.pi
+        near = (np.abs(s - sc) < 8.0) & (np.abs(dphi) * r < 8.0) & (np.cos(dphi) > 0)
+        cand = np.flatnonzero(near & (np.abs(h) < p.surface_tol_mm))
+        if len(cand) > 1500:  # the crossings only seed stage 2: a subsample is plenty (dense scanners)
+            cand = cand[np.linspace(0, len(cand) - 1, 1500).astype(np.int64)]
+        rim: list[tuple[float, float]] = []
+        for a in cand:
+            for dp, dq in ((0, 1), (0, -1), (1, 0), (-1, 0), (0, 2), (0, -2), (2, 0), (-2, 0)):
+                kb = (prof[a] + dp) * 1_000_000 + (pix[a] + dq)
+                pos = np.searchsorted(skey, kb)
+                if pos >= len(skey) or skey[pos] != kb:
+                    continue
+                b = order[pos]
+                if not (h[b] < -p.hole_depth_threshold_mm and near[b]):
+                    continue
+                if abs(dp) + abs(dq) == 2:
+                    # a two-step pair only when the point between is not a cleaner transition
+                    km = (prof[a] + dp // 2) * 1_000_000 + (pix[a] + dq // 2)
+                    pm = np.searchsorted(skey, km)
+                    if pm < len(skey) and skey[pm] == km:
+                        mid = order[pm]
+                        if h[mid] < -p.hole_depth_threshold_mm or abs(h[mid]) < p.surface_tol_mm:
+                            continue
+                        # interpolate along a -> mid -> b to the half-depth level
+                        pa, pmid, pb = (np.array([s[k], rho[k] * math.sin(dphi[k])]) for k in (a, mid, b))
+                        if h[mid] > level:
+                            t = (h[mid] - level) / (h[mid] - h[b]) if h[mid] != h[b] else 0.5
+                            q = pmid + t * (pb - pmid)
+                        else:
+                            t = (h[a] - level) / (h[a] - h[mid]) if h[a] != h[mid] else 0.5
+                            q = pa + t * (pmid - pa)
+                        rim.append((float(q[0]), float(q[1])))
+                        continue
+                t = (h[a] - level) / (h[a] - h[b])
+                pa = np.array([s[a], rho[a] * math.sin(dphi[a])])
+                pb = np.array([s[b], rho[b] * math.sin(dphi[b])])
+                q = pa + t * (pb - pa)
+                rim.append((float(q[0]), float(q[1])))
+        rim_a = np.unique(np.round(np.array(rim, dtype=float).reshape(-1, 2), 9), axis=0)
+        rec: dict[str, Any] = {"axial_mm": sc, "arc_mm": phc * r, "n_rim": int(len(rim_a)), "n_points": int(len(members)),
+                               "status": "ok", "reason": ""}
+        # Rough centre and radius: the rim crossings' circle when there are enough of them (stage
+        # 1), else the cavity's centroid; stage 2 below refines from every labelled sample.
+        if len(rim_a) >= p.min_rim_points:
+            cc, rr, res = _circle_fit(rim_a)
+            rms = float(np.sqrt(np.mean(res[np.abs(res) < 3 * max(np.median(np.abs(res)) * 1.4826, 0.05)] ** 2)))
+        else:
+            cc = np.array([sc, float(np.mean(rho[members] * np.sin(dphi[members])))])
+            rr = p.hole_diameter_mm / 2 if p.hole_diameter_mm else 2.5
+            rms = math.nan
+        if not (0.3 < rr < 8.0):
+            rr = p.hole_diameter_mm / 2 if p.hole_diameter_mm else 2.5
+        rec.update(rim_rms_mm=rms, axial_mm=float(cc[0]))
+        # Labelled samples around the rim (points between the surface and the floor: walls seen
+        # obliquely, mixed pixels, carry no clean label). Inside labels only at the floor depth: a
+        # mixed pixel straddling the rim reports a depth between surface and floor, and would
+        # otherwise label a point outside the rim "inside".
+        win = near & (np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1]) < rr + 1.8)
+        ring = win & (np.abs(np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1]) - rr) < 1.6)
+        lat = np.stack([s, rho * np.sin(dphi)], 1)
+        lat_in = np.stack([s, (r if p.hole_walls == "radial" else rho) * np.sin(dphi)], 1)
+        rec["_inside"] = lat_in[ring & (np.abs(h - floor) < p.surface_tol_mm)]
+        rec["_outside"] = lat[ring & (np.abs(h) < p.surface_tol_mm)]
+        rec["_frame"] = (phc, cc.copy())
+        if s[members].min() < s_lo + 1.0 or s[members].max() > s_hi - 1.0:
+            rec.update(status="rejected", reason="partial: the hole touches the end of the scanned surface")
+        holes.append(rec)
+    ok = [h_ for h_ in holes if h_["status"] == "ok"]
+    if ok:
+        # Stage 2: the rim radius shared by all holes (one drill) by maximum evidence, then each
+        # centre as the posterior mean given every classified sample.
+        radii = np.arange(1.5, 4.0, 0.05) if p.hole_diameter_mm is None else np.array([p.hole_diameter_mm / 2])
+        evidence = np.zeros(len(radii))
+        for h_ in ok:
+            for k, rad in enumerate(radii):
+                evidence[k] += _centre_posterior(h_["_inside"], h_["_outside"], rad, h_["_frame"][1], 1.0, 0.1)[2]
+        r_hole = float(radii[int(np.argmax(evidence))])
+        if p.hole_diameter_mm is None and 0 < np.argmax(evidence) < len(radii) - 1:
+            k = int(np.argmax(evidence))
+            a, b, c = evidence[k - 1], evidence[k], evidence[k + 1]
+            den = a - 2 * b + c
+            if den < 0:
+                r_hole += 0.05 * 0.5 * (a - c) / den
+        for h_ in ok:
+            mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, h_["_frame"][1], 1.2, 0.04)
+            mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.3, 0.015)
+            mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.12, 0.004)
+            phc, _ = h_["_frame"]
+            phi_c = phc + math.asin(max(-1.0, min(1.0, mean[1] / r)))
+            centre_local = np.array([mean[0], r * math.cos(phi_c), r * math.sin(phi_c)])
+            std = float(math.sqrt(max(np.trace(cov), 0.0)))
+            h_.update(centre_S0=c0 + Rf @ centre_local, axial_mm=float(mean[0]), arc_mm=phi_c * r, radius_mm=r_hole,
+                      centre_std_mm=std, crossing_centre_shift_mm=float(np.linalg.norm(mean - h_["_frame"][1])))
+            out_rel = h_["_outside"] - mean
+            close = np.abs(np.linalg.norm(out_rel, axis=1) - r_hole) < 0.8
+            ang = np.sort(np.degrees(np.arctan2(out_rel[close, 1], out_rel[close, 0])))
+            coverage = 360.0 - float(np.diff(np.concatenate([ang, ang[:1] + 360.0])).max()) if len(ang) > 1 else 0.0
+            h_["coverage_deg"] = coverage
+            if len(h_["_inside"]) < 4 or len(h_["_outside"]) < 8:
+                h_.update(status="rejected", reason=f"occluded: {len(h_['_inside'])} floor and {len(h_['_outside'])} rim-surface samples")
+            elif coverage < p.min_rim_coverage_deg:
+                h_.update(status="rejected", reason=f"partial/occluded: the surface around the rim is seen over {coverage:.0f} deg "
+                                                    f"(< {p.min_rim_coverage_deg:.0f} deg)")
+            elif std > p.max_centre_std_mm:
+                h_.update(status="rejected", reason=f"ill-constrained: centre std {std:.3f} mm (> {p.max_centre_std_mm} mm)")
+            else:
+                bad_in = np.linalg.norm(h_["_inside"] - mean, axis=1) > r_hole + 0.3
+                bad_out = np.linalg.norm(h_["_outside"] - mean, axis=1) < r_hole - 0.3
+                frac = (bad_in.sum() + bad_out.sum()) / max(1, len(h_["_inside"]) + len(h_["_outside"]))
+                h_["mislabelled_fraction"] = float(frac)
+                if frac > p.max_mislabelled_fraction:
+                    h_.update(status="rejected", reason=f"spiky: {100 * frac:.0f}% of the samples around the rim contradict a "
+                                                        f"round hole (> {100 * p.max_mislabelled_fraction:.0f}%)")
+    for h_ in holes:
+        for key in ("_inside", "_outside", "_frame"):
+            h_.pop(key, None)
+    return {"holes": holes, "cylinder": {"point": c0, "axis": u, "radius_mm": r}}
+
+
+def _centre_posterior(inside: np.ndarray, outside: np.ndarray, radius: float, guess: np.ndarray, half: float,
+                      step: float, tau: float = 0.03, eps: float = 0.01) -> tuple[np.ndarray, np.ndarray, float]:
+    """Posterior over the hole centre (tangent coordinates, mm) on a grid of +-``half`` around
+    ``guess``: every floor sample must lie within ``radius`` of the centre and every surface
+    sample outside it, each as a soft constraint ``eps + (1 - eps) sigmoid(margin / tau)``
+    (``eps`` tolerates a mislabelled sample). Uniform prior. Returns the posterior mean, its
+    covariance and the log evidence (for choosing the radius). Samples are exact positions on a
+    lattice, so this is the minimum-mean-square-error centre given the labels; a rim-crossing
+    fit would place each crossing halfway between lattice points and inherit the shadowing's
+    one-sided gaps."""
+    g = np.arange(-half, half + 1e-12, step)
+    CX, CY = np.meshgrid(guess[0] + g, guess[1] + g, indexing="ij")
+    C = np.stack([CX.ravel(), CY.ravel()], 1)
+    logp = np.zeros(len(C))
+    for pts, sign in ((inside, 1.0), (outside, -1.0)):
+        if len(pts) == 0:
+            continue
+        for lo in range(0, len(C), 2048):  # bounded memory: 2048 candidate centres at a time
+            d = np.linalg.norm(C[lo:lo + 2048, None, :] - pts[None, :, :], axis=2)
+            margin = sign * (radius - d) / tau
+            logp[lo:lo + 2048] += np.sum(np.log(eps + (1 - eps) / (1 + np.exp(-np.clip(margin, -50, 50)))), axis=1)
+    mx = logp.max()
+    w = np.exp(logp - mx)
+    Z = w.sum()
+    mean = (w @ C) / Z
+    dC = C - mean
+    cov = (dC * w[:, None]).T @ dC / Z
+    return mean, cov, float(mx + math.log(Z * step * step))
+
+
+# ----------------------------------------------------------------------------------- matching
+def match_markers(centres_S0: np.ndarray, c_R: np.ndarray, theta: np.ndarray, T_table_stage: np.ndarray,
+                  params: HandEyeParams | None = None) -> np.ndarray:
+    """Assign a detected hole (row of ``centres_S0``) to each CSV marker, or -1.
+
+    Hypotheses come from marker triplets whose pairwise robot-frame distances match the table-
+    frame distances of hole triplets placed at the markers' drilling angles (a rigid map keeps
+    distances); each is scored by how many markers then find a hole within ``match_tol_mm``."""
+    p = params or HandEyeParams()
+    n, m = len(c_R), len(centres_S0)
+    # Table-frame position of hole j if marker i was drilled there: (n, m, 3).
+    CT = np.stack([(np.append(c, 1.0) @ (T_table_stage @ np.stack([Rx(th) for th in theta])).transpose(0, 2, 1))[:, :3]
+                   for c in centres_S0], axis=1)
+    tol = p.match_tol_mm
+    rng = np.random.default_rng(0)
+    best = (-1, math.inf, None)
+    spread = np.argsort(-np.linalg.norm(c_R - c_R.mean(0), axis=1))
+    trip_list = [tuple(spread[:3])] + [tuple(rng.choice(n, 3, replace=False)) for _ in range(30)]
+    for a, b, c in trip_list:
+        dab, dac, dbc = (np.linalg.norm(c_R[x] - c_R[y]) for x, y in ((a, b), (a, c), (b, c)))
+        Dab = np.linalg.norm(CT[a][:, None] - CT[b][None], axis=2)
+        pairs = np.argwhere(np.abs(Dab - dab) < tol)
+        for j, k in pairs:
+            if j == k:
+                continue
+            Dac = np.linalg.norm(CT[c] - CT[a][j], axis=1)
+            Dbc = np.linalg.norm(CT[c] - CT[b][k], axis=1)
+            for l in np.flatnonzero((np.abs(Dac - dac) < tol) & (np.abs(Dbc - dbc) < tol)):
+                if l in (j, k):
+                    continue
+                T = umeyama(np.stack([CT[a][j], CT[b][k], CT[c][l]]), c_R[[a, b, c]])
+                pred = np.einsum("ij,nmj->nmi", T[:3, :3], CT) + T[:3, 3]
+                dist = np.linalg.norm(pred - c_R[:, None], axis=2)
+                assign = _greedy_assign(dist, tol)
+                score = int((assign >= 0).sum())
+                err = float(np.sum(dist[np.arange(n)[assign >= 0], assign[assign >= 0]]))
+                if score > best[0] or (score == best[0] and err < best[1]):
+                    best = (score, err, assign)
+        if best[0] == n:
+            break
+    if best[2] is None:
+        return -np.ones(n, dtype=np.int64)
+    return best[2]
+
+
+def _greedy_assign(dist: np.ndarray, tol: float) -> np.ndarray:
+    n, m = dist.shape
+    assign = -np.ones(n, dtype=np.int64)
+    used = np.zeros(m, dtype=bool)
+    for flat in np.argsort(dist, axis=None):
+        i, j = divmod(int(flat), m)
+        if dist[i, j] > tol:
+            break
+        if assign[i] < 0 and not used[j]:
+            assign[i] = j
+            used[j] = True
+    return assign
+
+
+# ----------------------------------------------------------------------------------- top level
+def _poses(scan: Any, calibration: dict[str, Any] | None) -> tuple[np.ndarray, np.ndarray, str]:
+    if calibration is None:
+        raise InputError("handeye: calibration.json content is required (T_table_stage and the scan mount's T_table_laser)")
+    if "T_table_stage" not in calibration:
+        raise InputError("calibration.json: missing \"T_table_stage\"")
+    T_ts = check_transform(np.asarray(calibration["T_table_stage"], float), "calibration.json:T_table_stage")
+    mounts = calibration.get("mounts", {})
+    if scan.mount not in mounts:
+        raise CalibrationError(f"calibration.json has no entry for the scan's mount {scan.mount!r} "
+                               f"(mounts: {sorted(mounts)}); calibrate that mount first")
+    T_tl = np.asarray(mounts[scan.mount]["T_table_laser"], float).reshape(-1, 4, 4)
+    return T_tl, T_ts, f"calibration mount {scan.mount!r}"
+
+
+def handeye(scan: Any, markers_csv: str | os.PathLike[str] | dict[str, np.ndarray], calibration: dict[str, Any] | None,
+            *, params: HandEyeParams | None = None) -> dict[str, Any]:
+    """Eye-to-hand calibration from a scan of the marker part (see the module docs).
+
+    ``scan``: a :class:`cvrepair_rs.archive.Scan` of the marker part; ``markers_csv``: path of
+    ``markers.csv`` (or the dict :func:`read_markers_csv` returns); ``calibration``: the
+    ``calibration.json`` content. Returns the ``handeye.json`` content: ``T_robot_table``,
+    per-marker residuals and leave-one-out errors, RMS and max, each marker's detected centre in
+    the table frame at its drilling angle, and every detected hole with its status.
+    Raises :class:`CalibrationError` when fewer than 3 markers match or they are collinear.
+    """
+    from cvrepair_rs.reconstruct import reconstruct
+
+    p = params or HandEyeParams()
+    mk = read_markers_csv(markers_csv) if not isinstance(markers_csv, dict) else markers_csv
+    where = str(markers_csv) if not isinstance(markers_csv, dict) else "markers"
+    check_marker_geometry(mk["c_R"], where, p.collinear_ratio)
+    T_tl, T_ts, pose_src = _poses(scan, calibration)
+    cloud = reconstruct(scan, frame="part", T_table_laser=T_tl, T_table_stage=T_ts, T_stage_part0=np.eye(4))
+    det = detect_holes(cloud, p)
+    ok = [h for h in det["holes"] if h["status"] == "ok"]
+    if len(ok) < 3:
+        raise CalibrationError(f"handeye: only {len(ok)} usable marker hole(s) found in the scan (of {len(det['holes'])} "
+                               f"cavities: {[h['reason'] for h in det['holes'] if h['status'] != 'ok']}); need >= 3")
+    centres = np.stack([h["centre_S0"] for h in ok])
+    assign = match_markers(centres, mk["c_R"], mk["theta"], T_ts, p)
+    matched = np.flatnonzero(assign >= 0)
+    if len(matched) < 3:
+        raise CalibrationError(f"handeye: only {len(matched)} marker(s) of {where} matched a detected hole within "
+                               f"{p.match_tol_mm} mm; need >= 3 (check the stage angles and the calibration)")
+    c_T = np.stack([(T_ts @ Rx(mk["theta"][i]) @ np.append(centres[assign[i]], 1.0))[:3] for i in matched])
+    c_R = mk["c_R"][matched]
+    check_marker_geometry(c_R, f"{where} (matched markers)", p.collinear_ratio)
+    fit = robust_rigid_fit(c_T, c_R, p)
+    T = fit["T"]
+    inl = fit["inliers"]
+    if inl.sum() < 3:
+        raise CalibrationError("handeye: fewer than 3 markers survive outlier rejection")
+    # Leave-one-out: refit without each inlier and predict it.
+    loo = np.full(len(matched), np.nan)
+    for k in np.flatnonzero(inl):
+        keep = inl.copy()
+        keep[k] = False
+        if keep.sum() >= 3:
+            Tk = robust_rigid_fit(c_T[keep], c_R[keep], p)["T"]
+            loo[k] = float(np.linalg.norm(_apply(Tk, c_T[k:k + 1])[0] - c_R[k]))
+    res = fit["residuals"]
+    markers = []
+    for row, i in enumerate(matched):
+        markers.append({"marker_id": int(mk["ids"][i]), "theta_rad": float(mk["theta"][i]), "commanded_R_mm": mk["c_R"][i],
+                        "detected_centre_T_mm": c_T[row], "predicted_R_mm": _apply(T, c_T[row:row + 1])[0],
+                        "residual_mm": float(res[row]), "loo_error_mm": None if np.isnan(loo[row]) else float(loo[row]),
+                        "used": bool(inl[row]), "status": "ok" if inl[row] else "outlier"})
+    for i in np.flatnonzero(assign < 0):
+        markers.append({"marker_id": int(mk["ids"][i]), "theta_rad": float(mk["theta"][i]), "commanded_R_mm": mk["c_R"][i],
+                        "detected_centre_T_mm": None, "residual_mm": None, "loo_error_mm": None, "used": False,
+                        "status": "not found in the scan"})
+    r_in = res[inl]
+    loo_in = loo[inl & ~np.isnan(loo)]
+    return {
+        "T_robot_table": T,
+        "rms_residual_mm": float(np.sqrt(np.mean(r_in**2))),
+        "max_residual_mm": float(r_in.max()),
+        "loo_rms_mm": float(np.sqrt(np.mean(loo_in**2))) if len(loo_in) else None,
+        "loo_max_mm": float(loo_in.max()) if len(loo_in) else None,
+        "n_markers_used": int(inl.sum()),
+        "robust_sigma_mm": float(fit["sigma"]),
+        "rotation_deg": rotation_angle_deg(T),
+        "markers": markers,
+        "holes": [{k: v for k, v in h.items()} for h in det["holes"]],
+        "cylinder_S0": det["cylinder"],
+        "poses": pose_src,
+        "scanner": {"model": scan.scanner.get("model"), "x_pitch_mm": scan.scanner.get("x_pitch_mm")},
+        "params": p.model_dump(),
+    }

@@ -1,0 +1,115 @@
+"""Eye-to-hand calibration on the simulated marker part against the simulator's true
+``T_robot_table``; robust rejection of a bad marker; bad marker files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cvrepair_rs.archive import read_scan
+from cvrepair_rs.errors import CalibrationError, InputError
+from cvrepair_rs.frames import inv, rotation_angle_deg
+from cvrepair_rs.handeye import HandEyeParams, handeye, read_markers_csv, robust_rigid_fit, umeyama
+from cvrepair_rs.frames import Rx, Rz, translation
+
+# The drill that made the holes is known (the simulator's 5 mm); the part's holes are cut as
+# radial height fields by the simulator, hence the wall model.
+PARAMS = HandEyeParams(hole_diameter_mm=5.0, hole_walls="radial")
+
+
+def _truth_calibration(scan) -> dict:
+    tr = scan.truth
+    return {"T_table_stage": tr["T_table_stage"], "mounts": {scan.mount: {"T_table_laser": tr["T_table_laser"]}}}
+
+
+def _errors(result: dict, truth: np.ndarray) -> tuple[float, float]:
+    T = np.asarray(result["T_robot_table"])
+    return float(np.linalg.norm(T[:3, 3] - truth[:3, 3])), rotation_angle_deg(inv(truth) @ T)
+
+
+@pytest.fixture(scope="module")
+def paper(simulated):
+    folder = simulated("markers")
+    scan = read_scan(folder / "markers.h5", load_truth=True)
+    return folder, scan, handeye(scan, folder / "markers.csv", _truth_calibration(scan), params=PARAMS)
+
+
+def test_paper_cell_meets_the_residual_and_translation_goals(paper) -> None:
+    folder, scan, res = paper
+    dt, dr = _errors(res, scan.truth["T_robot_table"])
+    assert res["rms_residual_mm"] <= 0.5 and res["max_residual_mm"] <= 0.5
+    assert dt <= 0.3, dt
+    # The goal is 0.05 deg; the paper preset's 1 mm pitch leaves a common arc bias of ~0.07 mm
+    # (measured 0.17 deg, see docs/planning.md). This bound catches a real regression.
+    assert dr <= 0.25, dr
+    assert res["n_markers_used"] >= 12
+    used = [m for m in res["markers"] if m["used"]]
+    assert all(m["loo_error_mm"] is not None and m["loo_error_mm"] < 0.6 for m in used)
+    assert res["loo_rms_mm"] >= res["rms_residual_mm"]  # predicting a left-out marker is harder
+    # Detected centres against the true hole centres in the table frame at the drilling angles.
+    truth_T = scan.truth["marker_centres_T"]
+    err = [np.linalg.norm(np.asarray(m["detected_centre_T_mm"]) - truth_T[m["marker_id"]]) for m in used]
+    assert np.median(err) < 0.25 and max(err) < 0.5, err
+    # Every rejected cavity says why.
+    assert all(h["reason"] for h in res["holes"] if h["status"] != "ok")
+
+
+def test_industrial_scanner_meets_every_goal(simulated) -> None:
+    folder = simulated("markers", preset="industrial", quick=True)
+    scan = read_scan(folder / "markers.h5", load_truth=True)
+    res = handeye(scan, folder / "markers.csv", _truth_calibration(scan), params=PARAMS)
+    dt, dr = _errors(res, scan.truth["T_robot_table"])
+    assert res["rms_residual_mm"] <= 0.1 and dt <= 0.1 and dr <= 0.05, (res["rms_residual_mm"], dt, dr)
+
+
+def test_a_mis_commanded_marker_is_rejected(paper, tmp_path) -> None:
+    folder, scan, _ = paper
+    text = (folder / "markers.csv").read_text().splitlines()
+    cols = text[3].split(",")
+    cols[1] = f"{float(cols[1]) + 1.5:.6f}"  # marker 2 commanded 1.5 mm off in x
+    text[3] = ",".join(cols)
+    bad = tmp_path / "markers.csv"
+    bad.write_text("\n".join(text) + "\n")
+    res = handeye(scan, bad, _truth_calibration(scan), params=PARAMS)
+    m2 = next(m for m in res["markers"] if m["marker_id"] == 2)
+    assert not m2["used"] and m2["status"] == "outlier" and m2["residual_mm"] > 1.0
+    dt, dr = _errors(res, scan.truth["T_robot_table"])
+    assert dt <= 0.3 and dr <= 0.25
+
+
+def test_robust_fit_recovers_a_transform_despite_outliers() -> None:
+    rng = np.random.default_rng(3)
+    T = translation(600, -100, -300) @ Rz(1.6) @ Rx(0.01)
+    src = rng.uniform(-50, 50, (14, 3))
+    dst = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.05, (14, 3))
+    dst[3] += [4.0, 0, 0]
+    dst[9] += [0, -3.0, 1.0]
+    fit = robust_rigid_fit(src, dst)
+    assert not fit["inliers"][3] and not fit["inliers"][9] and fit["inliers"].sum() == 12
+    assert np.linalg.norm(fit["T"][:3, 3] - T[:3, 3]) < 0.15
+    assert rotation_angle_deg(inv(T) @ fit["T"]) < 0.05
+    # Plain least squares on the same data is pulled off by the outliers.
+    assert np.linalg.norm(umeyama(src, dst)[:3, 3] - T[:3, 3]) > np.linalg.norm(fit["T"][:3, 3] - T[:3, 3])
+
+
+def _write(tmp_path, text: str):
+    p = tmp_path / "m.csv"
+    p.write_text(text)
+    return p
+
+
+def test_bad_marker_files_are_named(paper, tmp_path) -> None:
+    folder, scan, _ = paper
+    cal = _truth_calibration(scan)
+    with pytest.raises(InputError, match="missing column"):
+        read_markers_csv(_write(tmp_path, "marker_id,x_mm,y_mm,theta_rad\n0,1,2,0.1\n"))
+    with pytest.raises(InputError, match="duplicated marker_id"):
+        read_markers_csv(_write(tmp_path, "marker_id,x_mm,y_mm,z_mm,theta_rad\n0,1,2,3,0\n0,4,5,6,0\n1,7,8,9,0\n"))
+    with pytest.raises(InputError, match="line 2"):
+        read_markers_csv(_write(tmp_path, "marker_id,x_mm,y_mm,z_mm,theta_rad\n0,abc,2,3,0\n"))
+    with pytest.raises(CalibrationError, match="at least 3"):
+        handeye(scan, _write(tmp_path, "marker_id,x_mm,y_mm,z_mm,theta_rad\n0,1,2,3,0\n1,4,5,6,0\n"), cal)
+    with pytest.raises(CalibrationError, match="collinear"):
+        handeye(scan, _write(tmp_path, "marker_id,x_mm,y_mm,z_mm,theta_rad\n0,0,0,0,0\n1,10,0,0,0\n2,20,0,0,0\n3,30,0,0,0\n"), cal)
+    with pytest.raises(CalibrationError, match="no entry for the scan's mount"):
+        handeye(scan, folder / "markers.csv", {"T_table_stage": np.eye(4), "mounts": {}})
