@@ -30,6 +30,99 @@ class Mesh:
 
 # --- geometry: frame chain, filters, ray casting, knn (owner: foundation) ---
 
+class KdTree:
+    """3-D k-d tree over (N, 3) float64 points (mm, any frame); built once, queried in parallel.
+
+    Distances are Euclidean in mm; indices are rows of the points the tree was built on.
+    """
+    def __init__(self, points: npt.NDArray[np.float64]) -> None: ...
+    def __len__(self) -> int: ...
+    def query(
+        self, queries: npt.NDArray[np.float64], k: int
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        """k nearest points of each query, nearest first: (dist (Q, k) mm, idx (Q, k))."""
+    def nearest(
+        self, queries: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        """Nearest point of each query: (dist (Q,) mm, idx (Q,))."""
+    def query_radius(
+        self, queries: npt.NDArray[np.float64], radius: float
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """Points within radius mm (inclusive), compressed rows: (offsets (Q+1,), idx, dist)."""
+
+def cast_rays(
+    mesh: Mesh,
+    origins: npt.NDArray[np.float64],
+    directions: npt.NDArray[np.float64],
+    max_toi: float = ...,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """First hit of each ray (mesh frame, mm), parallel, GIL released.
+
+    Directions (R, 3) need not be unit; they are normalised and toi is the distance in mm
+    (<= max_toi, default inf). Both triangle sides are hit. Returns (toi (R,) NaN = miss,
+    face (R,) int64 index into the faces given to Mesh, -1 = miss, normal (R, 3) unit
+    winding-order normal of the triangle hit, NaN = miss).
+    """
+
+def segments_occluded(
+    mesh: Mesh,
+    starts: npt.NDArray[np.float64],
+    ends: npt.NDArray[np.float64],
+    eps_mm: float = ...,
+) -> npt.NDArray[np.bool_]:
+    """(R,) True where the mesh crosses start->end strictly between start+eps and end-eps (mm)."""
+
+def laser_to_frame(
+    x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    theta: npt.NDArray[np.float64],
+    station: npt.NDArray[np.int32] | npt.NDArray[np.int64],
+    T_table_laser: npt.NDArray[np.float64],
+    T_table_stage: npt.NDArray[np.float64],
+    T_stage_part0: npt.NDArray[np.float64],
+    frame: str = "part",
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+    """Laser profile points (x, z (M, P) mm, NaN = invalid, dropped) to frame
+    "laser" | "table" | "stage" | "part" per CONVENTIONS:
+    p_P = inv(T_stage_part0) @ Rx(-theta) @ inv(T_table_stage) @ T_table_laser[station] @ (x, 0, z).
+    theta (M,) rad; station (M,) index into T_table_laser (K, 4, 4). Returns (points (N, 3) mm,
+    profile (N,), index in profile (N,), station (N,)) in profile order.
+    """
+
+def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """p_a = T_a_b @ p_b for (N, 3) points in mm (parallel)."""
+
+def spike_filter(
+    x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    noise_mm: float,
+    k_sigma: float = 4.0,
+    floor_mm: float = 0.05,
+    window: int = 4,
+    max_index_span: int = 12,
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (M, P) of the spike / mixed-pixel filter along each profile (laser frame, mm).
+
+    A point is kept when the robust TLS line of its `window` valid neighbours on at least one
+    side passes within max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm) of it.
+    NaN points are never kept; points with < 2 neighbours on both sides are removed.
+    """
+
+def statistical_outliers(
+    points: npt.NDArray[np.float64], k: int = 16, std_ratio: float = 2.0
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (N,): mean distance to k nearest others <= mean + std_ratio * std (mm)."""
+
+def voxel_downsample(points: npt.NDArray[np.float64], voxel_mm: float) -> npt.NDArray[np.int64]:
+    """Increasing indices of one point per occupied voxel (origin-aligned grid, edge voxel_mm);
+    the point nearest its voxel's centroid."""
+
+def estimate_normals(
+    points: npt.NDArray[np.float64], viewpoints: npt.NDArray[np.float64], k: int = 16
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """k-NN PCA normals (N, 3), oriented toward viewpoints ((3,) or (N, 3), mm, same frame),
+    and surface variation (N,) = l_min / trace (0 on a plane)."""
+
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
 # --- registration: ICP, signed distance (owner: registration) ---
