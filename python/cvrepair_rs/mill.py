@@ -380,6 +380,8 @@ class LineCut:
     achieved_width_mm: float
     achieved_depth_mm: float
     force_n: float
+    profile_lateral_mm: list[float] = field(default_factory=list)  # groove section at mid-length
+    profile_depth_mm: list[float] = field(default_factory=list)
 
 
 def measure_line_cut(before: np.ndarray, after: np.ndarray, stock: _native.HeightField, x_mm: float,
@@ -425,10 +427,15 @@ def paper_one_line_cut(params: MillParams | None = None, resolution_mm: float = 
     identity = MachineTruth(np.eye(4), np.eye(4), np.eye(4))
     before = stock.radii
     res = execute([RobotPass(tip, axes, 0.0)], stock, cutter, identity, p)
-    width, depth = measure_line_cut(before, stock.radii, stock, 0.0, np.array([0.0, 1.0, 0.0]))
+    after = stock.radii
+    width, depth = measure_line_cut(before, after, stock, 0.0, np.array([0.0, 1.0, 0.0]))
     forces = res.passes[0].force_n
+    i = int(round(40.0 / stock.dx))
+    near = np.abs(theta - np.pi / 2) < 0.4
+    lateral = -(before[near, i] * np.cos(theta[near]))  # distance into the block from its edge
     return LineCut(PAPER_DESIGNED_WIDTH_MM, PAPER_DESIGNED_DEPTH_MM, width, depth,
-                   float(np.median(forces[forces > 0])) if np.any(forces > 0) else 0.0)
+                   float(np.median(forces[forces > 0])) if np.any(forces > 0) else 0.0,
+                   lateral.tolist(), (before[near, i] - after[near, i]).tolist())
 
 
 __all__ = [

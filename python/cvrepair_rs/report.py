@@ -293,3 +293,246 @@ def browser_check(report_path: str | os.PathLike[str], screenshot_path: str | os
         "dom": dom.stdout,
         "screenshot": shot,
     }
+
+
+# ----------------------------------------------------------------------------- a run's figures
+
+def _unwrapped(ax: Any, points_P: Any, values: Any, radius_mm: float, label: str, cmap: str = "RdBu_r",
+               vmax: float | None = None) -> Any:
+    import numpy as np
+
+    phi = np.arctan2(points_P[:, 2], points_P[:, 1])
+    lim = float(vmax if vmax is not None else max(np.percentile(np.abs(values), 99.5), 1e-3))
+    sc = ax.scatter(points_P[:, 0], radius_mm * phi, c=values, s=2, cmap=cmap, vmin=-lim, vmax=lim, linewidths=0)
+    ax.set_xlabel("x_P, mm")
+    ax.set_ylabel("arc R\u00b7phi, mm")
+    ax.figure.colorbar(sc, ax=ax, label=label)
+    return sc
+
+
+def fig_calibration_profile(scan: Any, calibration: dict[str, Any]) -> Figure:
+    """One cross-section profile (laser frame) with its fitted circle E_s, per station."""
+    import numpy as np
+
+    stations = calibration["stations"]
+    fig, axes = plt.subplots(1, len(stations), figsize=(4 * len(stations), 3.6), squeeze=False)
+    for ax, st in zip(axes[0], stations):
+        k = len(st["profile_index"]) // 3
+        prof = int(st["profile_index"][k])
+        x, z = np.asarray(scan.x[prof], float), np.asarray(scan.z[prof], float)
+        ok = np.isfinite(x) & np.isfinite(z)
+        c, r = np.asarray(st["centre_L_mm"][k], float), float(st["radius_mm"][k])
+        t = np.linspace(0, 2 * np.pi, 400)
+        ax.plot(x[ok], z[ok], ".", ms=3, label="profile points")
+        ax.plot(c[0] + r * np.cos(t), c[1] + r * np.sin(t), "-", lw=1, label=f"fit r = {r:.3f} mm")
+        ax.set_aspect("equal")
+        ax.set_xlim(x[ok].min() - 5, x[ok].max() + 5)
+        ax.set_ylim(z[ok].min() - 5, z[ok].max() + 3)
+        ax.set_title(f"station {st['station']}, profile {prof}")
+        ax.set_xlabel("x_L, mm")
+        ax.set_ylabel("z_L, mm")
+        ax.legend(fontsize=7)
+    return fig
+
+
+def fig_centre_ellipse(calibration: dict[str, Any]) -> Figure:
+    """The centres of the per-profile fits over a revolution (the ellipse E_i), per station."""
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5.2, 4.4))
+    for st in calibration["stations"]:
+        c = np.asarray(st["centre_L_mm"], float)
+        ax.plot(c[:, 0] - c[:, 0].mean(), c[:, 1] - c[:, 1].mean(), ".", ms=3, label=f"station {st['station']}")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x_L - mean, mm")
+    ax.set_ylabel("z_L - mean, mm")
+    ax.set_title("Circle centres over one revolution (E_i)")
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def fig_compensation(scan: Any, calibration: dict[str, Any], radial_deviation: Any) -> Figure:
+    """Radial deviation of the standard cylinder from its nominal radius, before (nominal
+    chain) and after compensation (calibrated chain), against the stage angle."""
+    import numpy as np
+
+    mount = calibration["mounts"][scan.mount]
+    r = float(calibration["radius_nominal_mm"])
+    before = radial_deviation(scan, scan.T_table_laser_nominal, np.eye(4), scan.T_stage_part0_nominal, r)
+    after = radial_deviation(scan, np.asarray(mount["T_table_laser"]), np.asarray(calibration["T_table_stage"]),
+                             np.asarray(calibration["T_stage_part0"]), r)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for d, label in ((before, "before compensation"), (after, "after compensation")):
+        th = np.asarray(scan.theta)[d["profile"]]
+        sel = slice(None, None, max(1, len(th) // 20000))
+        ax.plot(np.degrees(th[sel]), d["deviation"][sel], ".", ms=1.5, label=label)
+    ax.set_xlabel("stage angle theta, deg")
+    ax.set_ylabel("radial deviation, mm")
+    ax.set_title("Standard cylinder: deviation from nominal (cross-section scan)")
+    ax.legend(fontsize=8, markerscale=6)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def fig_defect(points_P: Any, deviation: Any, radius_mm: float, defects: list[dict[str, Any]]) -> Figure:
+    """The clay-lump pipe's signed deviation from the CAD, unwrapped, with the defects' boxes."""
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    _unwrapped(ax, points_P, deviation, radius_mm, "deviation from CAD, mm")
+    for d in defects:
+        c = np.asarray(d["centroid_mm"], float)
+        ax.plot(c[0], radius_mm * math.atan2(c[2], c[1]), "k+", ms=12)
+        ax.annotate(f"{d['kind']} {d['volume_mm3']:.0f} mm\u00b3", (c[0], radius_mm * math.atan2(c[2], c[1])), fontsize=8,
+                    xytext=(6, 6), textcoords="offset points")
+    ax.set_title("Defect against CAD (signed deviation, + = excess)")
+    return fig
+
+
+def fig_markers(handeye: dict[str, Any]) -> Figure:
+    """Per-marker residual of the eye-to-hand transform."""
+    import numpy as np
+
+    res = None
+    for key in ("residuals_mm", "per_marker_residual_mm", "marker_residuals_mm"):
+        if key in handeye:
+            res = handeye[key]
+            break
+    if res is None and "markers" in handeye:
+        res = [m.get("residual_mm") for m in handeye["markers"]]
+    if res is None:
+        raise InputError(f"handeye result has no per-marker residuals (keys: {sorted(handeye)})")
+    vals = np.array([np.nan if v is None else (np.linalg.norm(v) if np.ndim(v) else v) for v in res], dtype=float)
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    ax.bar(np.arange(len(vals)), np.nan_to_num(vals), color=["C0" if np.isfinite(v) else "C3" for v in vals])
+    ax.set_xlabel("marker")
+    ax.set_ylabel("residual, mm")
+    ax.set_title("Eye-to-hand calibration: marker residuals")
+    ax.grid(True, axis="y", alpha=0.3)
+    return fig
+
+
+def fig_path(points_P: Any, deviation: Any, radius_mm: float, passes: list[Any]) -> Figure:
+    """The first iteration's planned passes over the unwrapped deviation map."""
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    _unwrapped(ax, points_P, deviation, radius_mm, "deviation from CAD, mm")
+    layers = sorted({p.layer for p in passes})
+    for ps in passes:
+        pts = np.asarray(ps.points_P)
+        phi = np.unwrap(np.arctan2(pts[:, 2], pts[:, 1]))
+        ax.plot(pts[:, 0], radius_mm * phi, "-", lw=0.8, color=plt.cm.viridis(layers.index(ps.layer) / max(1, len(layers) - 1)))
+    ax.set_title(f"Planned path, first iteration: {len(passes)} passes in {len(layers)} layer(s)")
+    return fig
+
+
+def fig_cut_section(truth: Any, loop: Any, x_mm: float, before_radii: Any) -> Figure:
+    """Cross-section through the defect: stock before, the predicted and the true surface after
+    the loop, the last rescan's points near the section, and the nominal surface."""
+    import numpy as np
+
+    st = truth.stock
+    i = int(round((x_mm - st.x_range[0]) / st.dx))
+    th = st.theta
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    centre = np.argmax(before_radii[:, i] - truth.nominal[:, i])
+    rel = (th - th[centre] + np.pi) % (2 * np.pi) - np.pi
+    sel = np.abs(rel) < 0.8
+    order = np.argsort(rel[sel])
+    r0 = truth.nominal[sel, i][order]
+    ax.plot(np.degrees(rel[sel][order]), before_radii[sel, i][order] - r0, "-", label="stock before")
+    ax.plot(np.degrees(rel[sel][order]), st.radii[sel, i][order] - r0, "-", label="true stock after")
+    pred = loop.last_prediction
+    if pred is not None:
+        ip = int(round((x_mm - pred.grid.x0) / pred.grid.dx))
+        pr = (pred.grid.phi - th[centre] + np.pi) % (2 * np.pi) - np.pi
+        ps = np.abs(pr) < 0.8
+        o = np.argsort(pr[ps])
+        rn = np.interp(pr[ps][o], rel[sel][order], r0)
+        ax.plot(np.degrees(pr[ps][o]), pred.radii_after[ps, ip][o] - rn, "--", label="predicted after last plan")
+    if loop.last_rescan_points_P is not None:
+        p = loop.last_rescan_points_P
+        near = np.abs(p[:, 0] - x_mm) < 0.6
+        pr = (np.arctan2(p[near, 2], p[near, 1]) - th[centre] + np.pi) % (2 * np.pi) - np.pi
+        keep = np.abs(pr) < 0.8
+        ax.plot(np.degrees(pr[keep]), loop.last_rescan_deviation[near][keep], ".", ms=3, label="last rescan")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("angle from the defect peak, deg")
+    ax.set_ylabel("height above nominal, mm")
+    ax.set_title(f"The cut and the rescan: section at x = {x_mm:.1f} mm")
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def fig_prediction_vs_rescan(loop: Any, pnominal: Any, radius_mm: float) -> Figure:
+    """Paper's Fig. 12(c): rescanned minus predicted surface over the cells the last plan cut."""
+    import numpy as np
+
+    pred = loop.last_prediction
+    p, dev = loop.last_rescan_points_P, loop.last_rescan_deviation
+    j, i, ok = pred.grid.cells_of(p)
+    sel = ok & (pred.owner[j, i] >= 0)
+    diff = (pnominal[j, i] + dev - pred.radii_after[j, i])[sel]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if sel.any():
+        _unwrapped(ax, p[sel], diff, radius_mm, "rescan - predicted, mm", vmax=0.3)
+    ax.set_title("Rescanned against predicted surface, last milling iteration")
+    return fig
+
+
+def fig_paper_cut(cut: Any) -> Figure:
+    """The reproduced one-line cut: groove profile designed against achieved."""
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    lat, d = np.asarray(cut.profile_lateral_mm), np.asarray(cut.profile_depth_mm)
+    o = np.argsort(lat)
+    ax.fill_between(lat[o], -d[o], 0, alpha=0.4, label=f"achieved {cut.achieved_width_mm:.2f} x {cut.achieved_depth_mm:.2f} mm")
+    ax.plot([0, cut.designed_width_mm, cut.designed_width_mm, 0], [-cut.designed_depth_mm] * 2 + [0, 0], "k--",
+            label=f"designed {cut.designed_width_mm} x {cut.designed_depth_mm} mm")
+    ax.set_xlabel("across the feed, mm")
+    ax.set_ylabel("depth, mm")
+    ax.set_title("The paper's one-line cut, simulated with the compliance model")
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def add_run_figures(r: Report, ctx: dict[str, Any], summary: dict[str, Any]) -> None:
+    """Every figure of a demo run, in the paper's order (the demo's context dict)."""
+    import importlib
+
+    cal = importlib.import_module("cvrepair_rs.calibrate")
+    calib = ctx["calibration"]
+    cross = ctx["calib_scans"][0]
+    radius = float(calib["radius_nominal_mm"])
+    r.heading("Calibration (O.1, O.2)")
+    r.figure("calibration-fits", "Cross-section profiles and their fitted circles", fig_calibration_profile(cross, calib),
+             "one profile per station, laser frame (the paper's Fig. 9 a)")
+    r.figure("centre-ellipse", "The centre ellipse E_i", fig_centre_ellipse(calib), "circle centres over a revolution")
+    r.figure("compensation", "Cloud before and after compensation", fig_compensation(cross, calib, cal.radial_deviation),
+             "radial deviation of the standard cylinder from its nominal radius (the paper's Fig. 9 c)")
+    insp = ctx["inspection"]
+    pts, dev = insp.cloud.points, insp.cloud.scalars["deviation"]
+    r.heading("Defect identification (O.3)")
+    r.figure("defect", "Defect against CAD", fig_defect(pts, dev, radius, insp.defects), "the paper's Fig. 10")
+    r.heading("Eye-to-hand calibration and planning (O.4)")
+    r.figure("markers", "Marker residuals", fig_markers(ctx["handeye"]), "the paper's Fig. 11")
+    first = ctx["loop"].first_passes
+    if first:
+        r.figure("path", "Planned path", fig_path(pts, dev, radius, first), "first milling iteration, part frame")
+    r.heading("Milling and the repair loop")
+    r.figure("paper-cut", "One-line cut", fig_paper_cut(ctx["paper_cut"]), "designed against achieved (the paper's Fig. 12 a)")
+    truth = ctx["stock_truth"]
+    xc = float(insp.defects[0]["centroid_mm"][0]) if insp.defects else float(truth.stock.x_range[1] / 2)
+    r.figure("cut-rescan", "The cut and the rescan", fig_cut_section(truth, ctx["loop"], xc, ctx["stock_before"]),
+             "section through the defect (the paper's Fig. 12 b)")
+    if ctx["loop"].last_prediction is not None and ctx["loop"].last_rescan_points_P is not None:
+        g = ctx["loop"].last_prediction.grid
+        r.figure("prediction", "Predicted against rescanned", fig_prediction_vs_rescan(ctx["loop"], ctx["nominal"](g), radius),
+                 "the paper's Fig. 12 c")
+    r.figure("loop-residual", "Loop residual per iteration",
+             loop_residual_figure([it.to_json() for it in ctx["loop"].iterations], summary["tolerance_mm"]), "")
