@@ -49,18 +49,24 @@ def test_bad_keys_and_values_name_their_path(tmp_path, toml: str, needle: str) -
     assert needle in str(info.value) and str(path) in str(info.value)
 
 
+def _radius_keys(model, prefix):
+    from pydantic import BaseModel
+
+    for name, f in model.model_fields.items():
+        ann = f.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            yield from _radius_keys(ann, prefix + [name])
+        elif "radius" in name and ann in (float, int):
+            yield prefix + [name]
+
+
 def test_negative_radius_is_refused_with_its_key(tmp_path) -> None:
-    radius_keys = [
-        (section, name)
-        for section, model in cfgmod.SECTION_MODELS.items()
-        for name, f in model.model_fields.items()
-        if "radius" in name and f.annotation in (float, int)
-    ]
-    assert radius_keys, "no section has a radius parameter"
-    for section, name in radius_keys:
+    keys = [k for section, model in cfgmod.SECTION_MODELS.items() for k in _radius_keys(model, [section])]
+    assert keys, "no section has a radius parameter"
+    for key in keys:
         path = tmp_path / "r.toml"
-        path.write_text(f"[{section}]\n{name} = -1.0\n")
-        with pytest.raises(ConfigError, match=rf"{section}\.{name}"):
+        path.write_text(f"[{'.'.join(key[:-1])}]\n{key[-1]} = -1.0\n")
+        with pytest.raises(ConfigError, match=".".join(key).replace(".", r"\.")):
             cfgmod.load_config(path)
 
 
