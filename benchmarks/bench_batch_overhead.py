@@ -40,7 +40,10 @@ def main() -> None:
     for i in range(args.archives):
         with h5py.File(scans / f"a{i:05d}.h5", "w") as f:
             f.create_dataset("profiles/x", data=rng.normal(size=(100, 64)).astype(np.float32))
-    (root / "calibration.json").write_text(json.dumps({"standard_part": "standard_cylinder"}))
+    eye = np.eye(4).tolist()  # the least calibration.json that load_calibration accepts
+    (root / "calibration.json").write_text(json.dumps(
+        {"format": "cvrepair.calibration", "version": 1, "T_table_stage": eye,
+         "T_stage_part0": eye, "mounts": {"longitudinal": {"T_table_laser": [eye]}}}))
     (root / "part.stl").write_text("solid p\nendsolid p\n")
     cell = {"calibration": root / "calibration.json", "cad": root / "part.stl"}
 

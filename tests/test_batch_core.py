@@ -106,7 +106,7 @@ def kill_always(path: str, settings: BatchSettings) -> ArchiveResult:
 def cell(tmp_path: Path) -> dict[str, Path]:
     """Calibration and CAD files (their bytes only enter the settings hash here)."""
     calib = tmp_path / "calibration.json"
-    calib.write_text(json.dumps({"standard_part": "standard_cylinder", "radius_mm": 25.0}))
+    calib.write_text(json.dumps(minimal_calibration(25.0)))
     cad = tmp_path / "part.stl"
     cad.write_text("solid p\nendsolid p\n")
     return {"calibration": calib, "cad": cad}
@@ -128,6 +128,14 @@ def archives(tmp_path: Path) -> Path:
     (folder / "notes.txt").write_text("not an archive")
     (folder / ".part_09.h5.tmp.h5").write_bytes(b"half written by an atomic writer")
     return folder
+
+
+def minimal_calibration(radius_mm: float) -> dict:
+    """The least calibration.json that load_calibration accepts (identity poses)."""
+    eye = np.eye(4).tolist()
+    return {"format": "cvrepair.calibration", "version": 1, "T_table_stage": eye,
+            "T_stage_part0": eye, "standard_part": "standard_cylinder", "radius_mm": radius_mm,
+            "mounts": {"longitudinal": {"T_table_laser": [eye]}}}
 
 
 def comparable(table, same_task: bool = True) -> list[dict]:
@@ -219,8 +227,7 @@ def test_rerun_skips_done_and_settings_change_redoes(archives, cell, tmp_path) -
     renamed = [r for r in third.to_pylist() if r["path"].endswith("renamed.h5")][0]
     assert renamed["run_id"] == first.column("run_id")[0].as_py()
     # changing the calibration content changes the settings hash: everything is redone
-    cell["calibration"].write_text(json.dumps({"standard_part": "standard_cylinder",
-                                               "radius_mm": 25.001}))
+    cell["calibration"].write_text(json.dumps(minimal_calibration(25.001)))
     fourth = run_batch([archives], **cell, out_dir=out, workers=0, task=count_points)
     assert set(fourth.column("run_id").to_pylist()).isdisjoint(first.column("run_id").to_pylist())
     assert len(set(fourth.column("settings_sha256").to_pylist())) == 1

@@ -19,11 +19,7 @@ import pyarrow.parquet as pq
 import pytest
 import trimesh
 
-# TEMPORARY until the stages are merged into this branch; removed at integration.
-for _stage in ("archive", "sim", "calibrate", "identify"):
-    pytest.importorskip(f"cvrepair_rs.{_stage}")
-
-from cvrepair_rs.archive import read_scan  # noqa: E402
+from cvrepair_rs.archive import read_scan
 from cvrepair_rs.batch import RUN_COLUMNS, read_records, run_batch
 from cvrepair_rs.calibrate import calibrate, write_calibration
 from cvrepair_rs.identify import identify
@@ -47,6 +43,7 @@ def line(simulated, tmp_path_factory) -> dict[str, Path]:
         shutil.copy(simulated("clay_lump", seed=seed) / "clay_lump.h5",
                     scans / f"pipe_{seed:02d}.h5")
     shutil.copy(cal_dir / "calib_cross_section.h5", scans / "calib_cross_section.h5")
+    shutil.copy(cal_dir / "calib_longitudinal.h5", scans / "calib_longitudinal.h5")
     good = (scans / "pipe_00.h5").read_bytes()
     (scans / "truncated.h5").write_bytes(good[: len(good) * 2 // 3])
     (scans / "corrupt_noise.h5").write_bytes(np.random.default_rng(0).bytes(4096))
@@ -95,7 +92,20 @@ def test_bad_archives_are_failed_rows_and_good_ones_match_a_direct_call(line, re
     assert cal_row["action"] == "calibrate" and cal_row["kind"] == "cross_section"
     calib_out = json.loads((line["root"] / "reference" / "archives" / cal_row["result_dir"]
                             / "calibration.json").read_text())
-    assert "cross-section slide" in calib_out["mounts"]
+    assert list(calib_out["mounts"]) == ["cross-section slide"]
+    assert cal_row["registration_rmse_mm"] == calib_out["mounts"]["cross-section slide"][
+        "residual_rms_mm"] < 0.2
+    # the longitudinal scan of the standard part is calibrated with the cross-section scan
+    # beside it (the stage axis comes from that one), and reports its own mount's residual
+    lon_row = rows["calib_longitudinal.h5"]
+    assert lon_row["status"] == "ok" and lon_row["action"] == "calibrate", lon_row["error"]
+    lon_out = json.loads((line["root"] / "reference" / "archives" / lon_row["result_dir"]
+                          / "calibration.json").read_text())
+    assert sorted(lon_out["mounts"]) == ["cross-section slide", "longitudinal"]
+    assert lon_row["registration_rmse_mm"] == lon_out["mounts"]["longitudinal"]["residual_rms_mm"]
+    given = json.loads(line["calibration"].read_text())  # made from the same two scans
+    np.testing.assert_allclose(lon_out["mounts"]["longitudinal"]["T_table_laser"],
+                               given["mounts"]["longitudinal"]["T_table_laser"], atol=1e-9)
 
     calib = json.loads(line["calibration"].read_text())
     mesh = trimesh.load(line["cad"], force="mesh")

@@ -26,6 +26,7 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
+import functools
 import glob as _glob
 import hashlib
 import json
@@ -34,6 +35,7 @@ import multiprocessing
 import os
 import re
 import socket
+import threading
 import time
 import traceback
 import uuid
@@ -69,6 +71,8 @@ RECORD_FORMAT = "cvrepair.batch.record"
 RECORD_VERSION = 1
 #: Error types that say nothing about the archive itself: such failures are retried on a rerun.
 TRANSIENT_ERRORS = frozenset({"WorkerLost", "KilledWorker", "CancelledError"})
+#: Sections of ``params``: the stages the default task calls.
+PARAM_SECTIONS = ("identify", "calibration")
 PHASES = ("read", "reconstruct", "register", "identify", "calibrate", "write")
 
 #: One row per archive. Lengths mm, volumes mm^3, areas mm^2, times s.
@@ -198,7 +202,7 @@ class BatchSettings:
 
     ``calibration`` is the ``calibration.json`` content; ``cad_bytes`` the CAD mesh file's bytes
     (its type from ``cad_name``'s suffix); ``params`` maps stage name (``identify``,
-    ``calibration``, ``reconstruct``) to that stage's parameters (a dict); ``rust_threads``
+    ``calibration``) to that stage's parameters (a dict); ``rust_threads``
     bounds the Rust thread pool in each worker process (None: chosen by the runner).
     """
 
@@ -235,10 +239,13 @@ def make_settings(calibration: str | os.PathLike[str], cad: str | os.PathLike[st
     if not cad_bytes:
         raise InputError(f"{cad_path}: CAD mesh file is empty")
     canon_params = _canonical(dict(params or {}))
-    unknown = set(canon_params) - {"identify", "calibration", "reconstruct"}
+    unknown = set(canon_params) - set(PARAM_SECTIONS)
     if unknown:
         raise InputError(f"batch params: unknown section(s) {sorted(unknown)}; expected "
-                         "'identify', 'calibration' or 'reconstruct'")
+                         f"{' or '.join(map(repr, PARAM_SECTIONS))}")
+    if task is process_archive:  # validate now, not in every worker
+        for section in canon_params:
+            _stage_params(canon_params, section)
     cal_hash = file_sha256(cal_path)
     cad_hash = hashlib.sha256(cad_bytes).hexdigest()
     fingerprint = json.dumps(
@@ -253,10 +260,8 @@ def make_settings(calibration: str | os.PathLike[str], cad: str | os.PathLike[st
 
 
 def _load_calibration(path: Path) -> dict[str, Any]:
-    try:
-        from cvrepair_rs.calibrate import load_calibration
-    except ImportError:  # calibration stage not built into this package (yet)
-        return read_json(path, "calibration file")
+    from cvrepair_rs.calibrate import load_calibration
+
     return load_calibration(path)
 
 
@@ -318,10 +323,31 @@ def cad_mesh(settings: BatchSettings) -> Any:
 def is_calibration_scan(scan: Any, calibration: Mapping[str, Any] | None) -> bool:
     """True when the archive is to be calibrated rather than inspected: a cross-section scan, or
     a scan of the calibration's standard part."""
-    if scan.kind == "cross_section":
+    return _is_calibration(scan.kind, scan.part_name, calibration)
+
+
+def _is_calibration(kind: str, part_name: str, calibration: Mapping[str, Any] | None) -> bool:
+    if kind == "cross_section":
         return True
     standard = (calibration or {}).get("standard_part")
-    return bool(standard) and scan.part_name == standard
+    return bool(standard) and part_name == standard
+
+
+def _stage_params(params: Mapping[str, Any], section: str) -> Any:
+    """The pydantic parameter model of a stage from its section of the batch params."""
+    values = params.get(section)
+    if values is None:
+        return None
+    if section == "identify":
+        from cvrepair_rs.identify import IdentifyParams as model
+    else:
+        from cvrepair_rs.calibrate import CalibrationParams as model
+    try:
+        return model.model_validate(values)
+    except Exception as exc:  # pydantic.ValidationError, with every field named
+        from cvrepair_rs.errors import ConfigError
+
+        raise ConfigError(f"batch params [{section}]: {exc}") from None
 
 
 def _defect_metrics(defects: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -339,55 +365,115 @@ def _defect_metrics(defects: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def process_archive(path: str | os.PathLike[str], settings: BatchSettings) -> ArchiveResult:
+class _PhaseClock:
+    """Times the reconstruct and register calls that ``identify`` makes, per thread.
+
+    ``identify`` calls ``cvrepair_rs.reconstruct.reconstruct`` and
+    ``cvrepair_rs.identify.register`` through their modules' globals; wrapping those two names
+    (once per process, transparently: same arguments, same results) lets the batch report where
+    an inspection's time goes without the stage having to report it.
+    """
+
+    _local = threading.local()
+    _installed = False
+    _lock = threading.Lock()
+
+    @classmethod
+    def install(cls) -> None:
+        with cls._lock:
+            if cls._installed:
+                return
+            from cvrepair_rs import identify as identify_mod
+            from cvrepair_rs import reconstruct as reconstruct_mod
+
+            reconstruct_mod.reconstruct = cls._timed("reconstruct", reconstruct_mod.reconstruct)
+            identify_mod.register = cls._timed("register", identify_mod.register)
+            cls._installed = True
+
+    @classmethod
+    def _timed(cls, phase: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc = getattr(cls._local, "acc", None)
+                if acc is not None:
+                    acc[phase] = acc.get(phase, 0.0) + time.perf_counter() - t0
+
+        return wrapper
+
+    @classmethod
+    @contextlib.contextmanager
+    def measure(cls) -> Iterator[dict[str, float]]:
+        cls.install()
+        acc: dict[str, float] = {}
+        cls._local.acc = acc
+        try:
+            yield acc
+        finally:
+            cls._local.acc = None
+
+
+def process_archive(path: str | os.PathLike[str], settings: BatchSettings,
+                    companions: Sequence[str] = ()) -> ArchiveResult:
     """The real per-archive pipeline (the default task of :func:`run_batch`).
 
-    Reads the archive; a calibration scan (see :func:`is_calibration_scan`) is calibrated with
-    :func:`cvrepair_rs.calibrate.calibrate` and yields ``calibration.json``; any other archive
-    is reconstructed in the part frame with the calibration's poses, registered to the CAD
-    model and inspected with :func:`cvrepair_rs.identify.identify`, yielding ``defects.json``
-    (part frame, mm). Errors propagate; the runner turns them into a failed row.
+    Reads the archive. A calibration scan (see :func:`is_calibration_scan`) is calibrated with
+    :func:`cvrepair_rs.calibrate.calibrate` -- a cross-section scan alone, a scan of another
+    mount together with its ``companions`` (the cross-section scan of the same calibration set,
+    which the runner finds beside it) -- and yields ``calibration.json``; its row reports the
+    residual RMS of its own mount (mm). Any other archive is reconstructed in the part frame
+    with the calibration's poses, registered to the CAD model and inspected with
+    :func:`cvrepair_rs.identify.identify`, yielding ``defects.json`` (part frame, mm).
+    Errors propagate; the runner turns them into a failed row.
     """
     from cvrepair_rs.archive import read_scan
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     scan = read_scan(path)
+    others = [read_scan(c) for c in companions]
     timings["read"] = time.perf_counter() - t0
-    params = settings.params
     if is_calibration_scan(scan, settings.calibration):
         from cvrepair_rs.calibrate import calibrate
 
-        radius = float(settings.calibration.get("radius_mm", 25.0))
+        radius = float(settings.calibration.get("radius_nominal_mm", 25.0))
         t0 = time.perf_counter()
-        calib = calibrate([scan], radius_mm=radius, params=params.get("calibration"))
+        calib = calibrate([scan, *others], radius_mm=radius,
+                          params=_stage_params(settings.params, "calibration"))
         timings["calibrate"] = time.perf_counter() - t0
-        residuals = [m.get("residual_rms_mm") for m in calib.get("mounts", {}).values()]
-        residuals = [float(r) for r in residuals if r is not None]
+        own = calib.get("mounts", {}).get(scan.mount, {})
         return ArchiveResult(
             part_name=scan.part_name, kind=scan.kind, action="calibrate",
-            registration_rmse_mm=max(residuals) if residuals else None,
+            registration_rmse_mm=_opt_float(own.get("residual_rms_mm")),
+            n_points=_opt_int(own.get("n_points")),
             timings=timings, files={"calibration.json": calib})
 
     from cvrepair_rs.identify import identify
 
     mesh = cad_mesh(settings)
     t0 = time.perf_counter()
-    inspection = identify(scan, settings.calibration, mesh, params=params.get("identify"))
+    with _PhaseClock.measure() as phases:
+        inspection = identify(scan, settings.calibration, mesh,
+                              params=_stage_params(settings.params, "identify"))
     elapsed = time.perf_counter() - t0
-    phase_times = getattr(inspection, "timings", None) or {}
-    split = {k: float(phase_times[k]) for k in ("reconstruct", "register") if k in phase_times}
-    timings.update(split)
-    timings["identify"] = max(0.0, elapsed - sum(split.values()))
+    timings.update(phases)
+    timings["identify"] = max(0.0, elapsed - sum(phases.values()))
     reg = inspection.registration or {}
     cloud = getattr(inspection, "cloud", None)
     return ArchiveResult(
         part_name=scan.part_name, kind=scan.kind, action="identify",
-        registration_rmse_mm=_opt_float(reg.get("rmse_mm", reg.get("rmse"))),
+        registration_rmse_mm=_opt_float(reg.get("rmse")),
         registration_fitness=_opt_float(reg.get("fitness")),
         n_points=None if cloud is None else int(len(cloud.points)),
         timings=timings, files={"defects.json": inspection.to_json()},
         **_defect_metrics(inspection.defects))
+
+
+def _opt_int(value: Any) -> int | None:
+    return None if value is None else int(value)
 
 
 def _opt_float(value: Any) -> float | None:
@@ -401,15 +487,17 @@ def _opt_float(value: Any) -> float | None:
 
 @dataclasses.dataclass(frozen=True)
 class ArchiveJob:
-    """One archive to process: its absolute path, content hash, record key and result folder
-    name, the task to run, and which attempt this is."""
+    """One archive to process: its absolute path, content hash, record key (covering its
+    companions too) and result folder name, the task to run, and which attempt this is."""
 
     path: str
     content_sha256: str
     key: str
     result_name: str
-    task: Callable[[str, BatchSettings], ArchiveResult]
+    task: Callable[..., ArchiveResult]
     attempt: int = 1
+    #: other archives the task needs (the cross-section scan of a calibration set)
+    companions: tuple[str, ...] = ()
 
 
 def _utc_now() -> str:
@@ -465,7 +553,8 @@ def run_archive(job: ArchiveJob, settings: BatchSettings, run_id: str = "") -> d
     started = _utc_now()
     files: dict[str, Any] = {}
     try:
-        result = job.task(job.path, settings)
+        extra = {"companions": job.companions} if job.companions else {}
+        result = job.task(job.path, settings, **extra)
         if not isinstance(result, ArchiveResult):
             raise TypeError(f"task {_task_name(job.task)} returned {type(result).__name__}, "
                             "expected ArchiveResult")
@@ -809,7 +898,9 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
         row_names: list[str] = []  # the result folder of each input, in input order
         todo: list[ArchiveJob] = []
         queued: set[str] = set()
-        for p, content in zip(paths, _hash_all(paths), strict=True):
+        hashes = dict(zip(paths, _hash_all(paths), strict=True))
+        companions_of = _calibration_sets(paths, settings.calibration)
+        for p, content in hashes.items():
             stem = _safe_name(p.stem)
             if isinstance(content, OSError):
                 exc = content
@@ -820,16 +911,22 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
                                                   f"{p}: cannot read the archive ({exc})"))
                 row_names.append(name)
                 continue
+            companions = companions_of.get(p, ())
             key = f"{content[:32]}-{settings.settings_sha256[:16]}"
+            if companions:
+                extra = "".join(hashes[c] for c in companions if isinstance(hashes[c], str))
+                key += "-" + hashlib.sha256(extra.encode()).hexdigest()[:8]
             hit = by_key.get(key)
             if hit is not None and _counts_as_done(hit[1], retry_failed):
                 row_names.append(hit[0])
                 continue
-            name = hit[0] if hit is not None else f"{stem}-{key[:12]}{key[32:41]}"
+            name = (hit[0] if hit is not None
+                    else f"{stem}-{hashlib.sha256(key.encode()).hexdigest()[:16]}")
             row_names.append(name)
             if key not in queued:  # the same bytes under two names are processed once
                 queued.add(key)
-                todo.append(ArchiveJob(str(p), content, key, name, task))
+                todo.append(ArchiveJob(str(p), content, key, name, task,
+                                       companions=tuple(str(c) for c in companions)))
                 by_key[key] = (name, {})
 
         _write_manifest(out, settings, run_id, len(paths), len(todo))
@@ -865,6 +962,44 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
         write_table(table, out)
         _write_manifest(out, settings, run_id, len(paths), len(todo), finished=True)
     return table
+
+
+def _peek(path: Path) -> tuple[str, str] | None:
+    """(kind, part name) of an archive from its attributes alone; None when unreadable (the
+    task will then report why)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            kind = f.attrs.get("kind", "")
+            part = f["part"].attrs.get("name", "") if "part" in f else ""
+    except Exception:  # corrupt or truncated: not our business here
+        return None
+    as_text = (lambda v: v.decode() if isinstance(v, bytes) else str(v))
+    return as_text(kind), as_text(part)
+
+
+def _calibration_sets(paths: Sequence[Path], calibration: Mapping[str, Any]
+                      ) -> dict[Path, tuple[Path, ...]]:
+    """For each scan of the standard part that is not a cross-section scan, the cross-section
+    scan of the standard part in the same folder (a calibration set is calibrated together: the
+    stage axis and the mounting come from the cross-section scan). Scans without exactly one
+    such companion get none, and their calibration fails with a message saying why."""
+    standard = calibration.get("standard_part")
+    if not standard:
+        return {}
+    peeks = {p: _peek(p) for p in paths}
+    cross: dict[Path, list[Path]] = {}
+    for p, pk in peeks.items():
+        if pk is not None and pk[0] == "cross_section" and pk[1] == standard:
+            cross.setdefault(p.parent, []).append(p)
+    out: dict[Path, tuple[Path, ...]] = {}
+    for p, pk in peeks.items():
+        if pk is not None and pk[1] == standard and pk[0] != "cross_section":
+            found = cross.get(p.parent, [])
+            if len(found) == 1:
+                out[p] = (found[0],)
+    return out
 
 
 def _hash_all(paths: Sequence[Path]) -> list[str | OSError]:

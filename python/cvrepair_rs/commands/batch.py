@@ -11,8 +11,8 @@ from cvrepair_rs.commands._common import console, user_errors
 
 
 def _load_params(path: Path | None) -> dict:
-    """Stage parameters for the batch from a JSON or TOML file with sections ``identify``,
-    ``calibration`` and/or ``reconstruct``."""
+    """Stage parameters for the batch from a JSON or TOML file with sections ``identify``
+    and/or ``calibration`` (other top-level keys are refused by run_batch)."""
     if path is None:
         return {}
     from cvrepair_rs.errors import ConfigError
@@ -34,7 +34,7 @@ def _load_params(path: Path | None) -> dict:
         raise ConfigError(f"{path}: not valid {path.suffix.lstrip('.').upper() or 'JSON'} ({exc})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a table/object of sections at the top level")
-    return {k: v for k, v in data.items() if k in ("identify", "calibration", "reconstruct")}
+    return data
 
 
 def batch(
@@ -44,7 +44,7 @@ def batch(
     out: Annotated[Path, typer.Option("--out", help="Output folder: results.parquet, results.csv, archives/<name>/.")],
     workers: Annotated[Optional[int], typer.Option("--workers", help="Local worker processes (default: one per core; 0 = in this process).")] = None,
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Run on a Dask cluster, e.g. tcp://HOST:8786.")] = None,
-    params: Annotated[Optional[Path], typer.Option("--params", help="JSON/TOML file of stage parameters: sections identify, calibration, reconstruct.")] = None,
+    params: Annotated[Optional[Path], typer.Option("--params", help="JSON/TOML file of stage parameters: sections identify, calibration.")] = None,
     rust_threads: Annotated[Optional[int], typer.Option("--rust-threads", help="Rust threads per worker (default: cores / workers).")] = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Redo archives that failed in an earlier run.")] = False,
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="Attempts per archive when its worker process dies.")] = 3,
