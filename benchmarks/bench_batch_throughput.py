@@ -94,7 +94,8 @@ def main() -> None:
     archives, calibration, cad = make_archives(root, args.archives, args.preset)
     size_mb = sum(p.stat().st_size for p in archives) / len(archives) / 1e6
     print(f"{len(archives)} archives ({size_mb:.1f} MB each, preset {args.preset}) made in "
-          f"{time.perf_counter() - t0:.1f} s; {os.cpu_count()} cores")
+          f"{time.perf_counter() - t0:.1f} s; {os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.1f} (other jobs on the machine slow every figure below)")
 
     loop_s = plain_loop(archives, calibration, cad, root / "loop")
     rate_loop = len(archives) / loop_s * 60
@@ -112,9 +113,16 @@ def main() -> None:
                   for c in table.column_names if c.startswith("t_") and c != "t_total_s"}
         busy = sum(phases.values()) or 1.0
         split = ", ".join(f"{c[2:-2]} {v / busy:4.0%}" for c, v in phases.items() if v > 0)
+        # steady state: the pool's start and each worker's first archive left out
+        rows = sorted(table.to_pylist(), key=lambda r: r["finished_utc"])
+        firsts = {r["worker"]: r for r in reversed(rows)}
+        per_archive = [r["t_total_s"] for r in rows if firsts[r["worker"]] is not r] or [
+            r["t_total_s"] for r in rows]
+        steady = workers * 60 / (sum(per_archive) / len(per_archive))
         print(f"batch --workers {workers} (Rust threads {max(1, (os.cpu_count() or 1) // workers)}"
               f" each): {wall:6.2f} s  {rate:6.1f} archives/min  ratio to loop "
-              f"{rate / rate_loop:4.2f}  ({ok}/{len(archives)} ok; phases: {split})")
+              f"{rate / rate_loop:4.2f}; steady state {steady:6.1f} archives/min "
+              f"({ok}/{len(archives)} ok; phases: {split})")
 
     split = time_split(archives, calibration, cad, root / "profiled")
     total = split["total"]

@@ -608,6 +608,14 @@ def _init_local_worker(settings: BatchSettings, rust_threads: int) -> None:
     global _WORKER_SETTINGS
     _WORKER_SETTINGS = settings
     bound_rust_threads(rust_threads)
+    if settings.task_name == _task_name(process_archive):
+        # Pay the imports and the CAD parse while the pool starts, not in the first archive.
+        import cvrepair_rs.archive  # noqa: F401
+        import cvrepair_rs.calibrate  # noqa: F401
+        import cvrepair_rs.identify  # noqa: F401
+
+        with contextlib.suppress(CvRepairError):  # a bad CAD file fails each task, with its row
+            cad_mesh(settings)
 
 
 def _run_local_job(job: ArchiveJob, run_id: str) -> dict[str, Any]:
