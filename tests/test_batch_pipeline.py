@@ -174,3 +174,27 @@ def test_default_task_is_the_real_pipeline(line, reference) -> None:
     manifest = json.loads((line["root"] / "reference" / "batch.json").read_text())
     assert manifest["task"] == "cvrepair_rs.batch.process_archive"
     assert manifest["runs"][-1]["finished"] is True
+
+
+def test_stage_params_are_validated_before_anything_runs(line, tmp_path) -> None:
+    from cvrepair_rs import ConfigError
+
+    with pytest.raises(ConfigError, match=r"\[identify\].*k_sigma"):
+        run_batch([line["scans"]], calibration=line["calibration"], cad=line["cad"],
+                  out_dir=tmp_path / "o", params={"identify": {"k_sigma": -1.0}})
+    with pytest.raises(ConfigError, match=r"\[calibration\].*no_such_field"):
+        run_batch([line["scans"]], calibration=line["calibration"], cad=line["cad"],
+                  out_dir=tmp_path / "o", params={"calibration": {"no_such_field": 1}})
+    assert not (tmp_path / "o" / "archives").exists()
+
+
+def test_cli_refuses_a_missing_input_with_a_clear_message(line, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from cvrepair_rs.cli import app
+
+    res = CliRunner().invoke(app, ["batch", str(tmp_path / "nope.h5"), "--calibration",
+                                   str(line["calibration"]), "--cad", str(line["cad"]),
+                                   "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    assert "nope.h5: no such file or folder" in " ".join(res.output.split())  # rich wraps lines

@@ -342,12 +342,17 @@ def _stage_params(params: Mapping[str, Any], section: str) -> Any:
         from cvrepair_rs.identify import IdentifyParams as model
     else:
         from cvrepair_rs.calibrate import CalibrationParams as model
+    from pydantic import ValidationError
+
+    from cvrepair_rs.errors import ConfigError
+
     try:
         return model.model_validate(values)
-    except Exception as exc:  # pydantic.ValidationError, with every field named
-        from cvrepair_rs.errors import ConfigError
-
-        raise ConfigError(f"batch params [{section}]: {exc}") from None
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or '(section)'}: {e['msg']} (got {e.get('input')!r})"
+            for e in exc.errors())
+        raise ConfigError(f"batch params [{section}] for {model.__name__}: {problems}") from None
 
 
 def _defect_metrics(defects: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
