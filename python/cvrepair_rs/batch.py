@@ -641,10 +641,6 @@ def _safe_name(stem: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._") or "archive"
 
 
-def _record_path(out_dir: Path, result_name: str) -> Path:
-    return out_dir / "archives" / result_name / "record.json"
-
-
 def _write_output(out_dir: Path, output: dict[str, Any]) -> dict[str, Any]:
     """Write an archive's result files, then its record (last: the record means "done")."""
     record = dict(output["record"])
