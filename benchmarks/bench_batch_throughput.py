@@ -9,7 +9,8 @@ process with the Rust pool at its default size (all cores); the batch runs with
 ``workers`` processes and ``cores // workers`` Rust threads each. The time split comes from
 cProfile over the plain loop: "Rust" is the time inside calls into ``cvrepair_rs._native``
 (self time of those built-ins), "I/O" the time in ``read_scan`` and in writing ``defects.json``,
-"Python" the rest (cProfile's own overhead lands there, so it is an upper bound).
+"Python" the rest (cProfile's own overhead lands there, so it is an upper bound), with the
+share of numpy's compiled loops inside it shown apart.
 """
 
 from __future__ import annotations
@@ -73,10 +74,30 @@ def time_split(archives: list[Path], calibration: Path, cad: Path, out: Path) ->
     profiler.disable()
     stats = pstats.Stats(profiler).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
     rust = sum(tt for (_f, _l, name), (_cc, _nc, tt, _ct, _) in stats.items() if "_native" in name)
+    # numpy's C loops (ufuncs, array methods, numpy built-ins): part of "Python" below, shown
+    # apart because it is compiled code driven from Python
+    numpy_c = sum(tt for (f, _l, name), (_cc, _nc, tt, _ct, _) in stats.items()
+                  if f == "~" and "_native" not in name
+                  and ("numpy" in name or "ndarray" in name or "ufunc" in name))
     io = sum(ct for (f, _l, name), (_cc, _nc, _tt, ct, _) in stats.items()
              if (name == "read_scan" and f.endswith("archive.py"))
              or (name == "write_json" and f.endswith("io.py")))
-    return {"total": total, "io": io, "rust": rust, "python": max(0.0, total - io - rust)}
+    # cProfile does not see a native class being constructed (identify builds the CAD's BVH,
+    # cvrepair_rs._native.Mesh, in every call): time that build apart and move it to Rust.
+    import numpy as np
+    import trimesh
+
+    from cvrepair_rs import _native
+
+    m = trimesh.load(cad, force="mesh")
+    v = np.ascontiguousarray(m.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(m.faces, dtype=np.int64)
+    t0 = time.perf_counter()
+    _native.Mesh(v, f)
+    mesh_build = time.perf_counter() - t0
+    rust += mesh_build * len(archives)
+    return {"total": total, "io": io, "rust": rust, "numpy": numpy_c, "mesh_build": mesh_build,
+            "python": max(0.0, total - io - rust)}
 
 
 def main() -> None:
@@ -128,7 +149,8 @@ def main() -> None:
     total = split["total"]
     print(f"time split of the plain loop under cProfile ({total:.2f} s): I/O "
           f"{split['io'] / total:4.0%}, Rust {split['rust'] / total:4.0%}, Python "
-          f"{split['python'] / total:4.0%}")
+          f"{split['python'] / total:4.0%} (of which numpy's C loops {split['numpy'] / total:4.0%}); "
+          f"the CAD's BVH, rebuilt by identify for every archive, takes {split['mesh_build']:.2f} s each")
     if args.keep is None:
         shutil.rmtree(root, ignore_errors=True)
 
