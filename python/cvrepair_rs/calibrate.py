@@ -55,6 +55,9 @@ class CalibrationParams(BaseModel):
     min_revolution: float = Field(0.25, gt=0, le=1, description="fewest revolutions per station (0.25 = a quarter turn)")
     max_residual_mm: float = Field(0.5, gt=0, description="robust residual scale above which the surface is 'not a cylinder', mm")
     max_iter: int = Field(30, ge=1, le=500, description="joint Levenberg-Marquardt iterations")
+    tilt_prior_deg: float = Field(1.0, ge=0, description=(
+        "prior std of the cross-section laser's tilt about its nominal pose (the mount's tolerance), deg; 0 = none. "
+        "A cross-section sees the tilt only to second order, where it trades off against the radius"))
     roll_prior_deg: float = Field(0.5, gt=0, description=(
         "prior std of a non-cross-section scanner's roll about the rotation axis, deg: a longitudinal line sees that "
         "roll (and its offset normal to the laser plane) only to second order, so it is kept near nominal"))
@@ -174,17 +177,28 @@ def _stage_part0(c0: np.ndarray, u: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------ per-profile fits
 
 def profile_fits(scan: Scan, radius_mm: float, params: CalibrationParams) -> dict[str, np.ndarray]:
-    """Robust geometric circle per profile (laser plane x_L, z_L, mm) and the constrained ellipse
-    E_s(theta) (semi-minor = ``radius_mm``) the paper's method uses. Profiles with too few valid
-    points or a failed fit are marked ``ok = False``; their numbers are 0, never NaN."""
+    """Robust geometric circle per profile (laser plane x_L, z_L, mm), batched in Rust.
+    Profiles with too few valid points or a failed fit are marked ``ok = False``; their numbers
+    are 0, never NaN. (The paper's constrained ellipses E_s are fitted only where its method
+    needs them, near the ends A and B of E_i's major axis.)"""
     x = np.ascontiguousarray(scan.x, dtype=np.float64)
     z = np.ascontiguousarray(scan.z, dtype=np.float64)
     circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 30, params.min_points_per_profile)
-    ell = _native.fit_ellipses_batch(x, z, float(radius_mm), True, params.profile_robust, 30, params.min_points_per_profile)
-    ok = circ["ok"] & ell["ok"]
     return {"centre": circ["params"][:, :2], "radius": circ["params"][:, 2], "std": circ["std"], "rms": circ["rms"],
-            "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": ok, "inliers": circ["inliers"],
-            "ellipse": ell["params"], "n_valid": scan.valid.sum(axis=1)}
+            "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": circ["ok"], "inliers": circ["inliers"],
+            "n_valid": scan.valid.sum(axis=1), "profile_robust": params.profile_robust,
+            "min_points": params.min_points_per_profile}
+
+
+def _semi_major_near(scan: Scan, fits: dict[str, Any], rows: np.ndarray, i: int, win: int, radius_mm: float) -> float:
+    """Median semi-major axis of the constrained ellipses E_s (semi-minor = radius) of the
+    profiles within +-win of station row i."""
+    j = rows[np.arange(i - win, i + win + 1) % rows.size]
+    x = np.ascontiguousarray(scan.x[j], dtype=np.float64)
+    z = np.ascontiguousarray(scan.z[j], dtype=np.float64)
+    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 30, fits["min_points"])
+    a = e["params"][e["ok"], 2]
+    return float(np.median(a)) if a.size else float(radius_mm)
 
 
 def _check_station_coverage(scan: Scan, fits: dict[str, np.ndarray], params: CalibrationParams) -> list[np.ndarray]:
@@ -307,7 +321,6 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
     ecc_vec, s_pos = [], []
     for k, rows in enumerate(stations):
         cen = fits["centre"][rows]
-        E = fits["ellipse"][rows]
         theta = scan.theta[rows]
         ei = _native.fit_ellipse(np.ascontiguousarray(cen[:, 0]), np.ascontiguousarray(cen[:, 1]), None, True, "huber")
         a, b, ang = ei["semi_major"], ei["semi_minor"], ei["angle"]
@@ -316,12 +329,8 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
         iA = int(np.argmin(np.linalg.norm(cen - A_pt, axis=1)))
         iB = int(np.argmin(np.linalg.norm(cen - B_pt, axis=1)))
         win = max(2, rows.size // 72)  # average E_s over +-5 deg of rotation around A and B
-
-        def semi_major_near(i: int) -> float:
-            j = np.arange(i - win, i + win + 1) % rows.size
-            return float(np.median(E[j, 2]))
-
-        aA, aB = semi_major_near(iA), semi_major_near(iB)
+        aA = _semi_major_near(scan, fits, rows, iA, win, radius_mm)
+        aB = _semi_major_near(scan, fits, rows, iB, win, radius_mm)
         # beta = asin(r_c / a) (the printed pi/2 - acos(a / r_c) inverts the ratio).
         bA = math.asin(min(1.0, radius_mm / aA)) if aA > 0 else math.pi / 2
         bB = math.asin(min(1.0, radius_mm / aB)) if aB > 0 else math.pi / 2
@@ -457,8 +466,10 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     free_tr = [[False, True, True] for _ in range(K)]
     free_centre = [True, True, K >= 2, K >= 2]
     x, z, th, st = _grid(scan)
+    prior = np.zeros(3 + 3 * K + 5)
+    prior[1:3] = math.radians(params.tilt_prior_deg)
     fit = _native.fit_cylinder_joint(x, z, th, st, poses0, list(map(float, centre0)), float(r0), free_rot, free_tr,
-                                     free_centre, bool(params.fit_radius), params.robust, params.max_iter, 50)
+                                     free_centre, bool(params.fit_radius), params.robust, params.max_iter, 50, list(prior))
     if fit["sigma"] > params.max_residual_mm:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm of the cylinder fit exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not a cylinder")
@@ -473,10 +484,29 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     if abs(vals["radius_mm"] - radius_mm) > params.radius_tolerance_mm:
         raise CalibrationError(f"{label}: fitted radius {vals['radius_mm']:.3f} mm is far from the nominal {radius_mm} mm")
     held, free = _mount_dofs(free_rot, free_tr, K)
+    if params.tilt_prior_deg > 0:
+        free = [f + (f" (prior {params.tilt_prior_deg} deg about nominal)" if f.startswith("rotation") else "") for f in free]
     return fits, stations, paper, fit, vals, std, held, free
 
 
-def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float, params: CalibrationParams):
+def _other_mount_figures(fit: dict[str, Any], T_table_stage: np.ndarray, step: np.ndarray) -> dict[str, Any]:
+    """Figures of a non-cross-section mount from its joint fit perturbed by ``step``: the refined
+    ``T_table_laser``, the rotation axis in its laser frame and the axis's trace in the plane."""
+    P, _, _ = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
+    T_L_S = inv(P[0])
+    d = T_L_S[:3, 0]
+    o = P[0, :3, 3]
+    p = T_L_S[:3, :3] @ np.array([o[0], 0.0, 0.0]) + T_L_S[:3, 3]   # axis point nearest the laser origin
+    # Trace of the axis in the laser plane: direction angle in (x_L, z_L), height at x_L = 0.
+    t0 = -p[0] / d[0] if abs(d[0]) > 1e-9 else 0.0
+    q = p + t0 * d
+    return {"T_table_laser": np.einsum("ij,kjl->kil", T_table_stage, P), "axis_point_L": p, "axis_direction_L": d,
+            "trace_angle_deg": math.degrees(math.atan2(d[2], d[0])), "trace_height_mm": q[2], "normal_offset_mm": q[1],
+            "laser_tilt_deg": math.degrees(math.asin(min(1.0, abs(d[1])))), "yaw_deg": math.degrees(math.atan2(d[1], d[0]))}
+
+
+def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float,
+                           params: CalibrationParams, radius_std: float = 0.0):
     """Refine ``T_table_laser`` of a mount from its scan of the same cylinder (known from the
     cross-section): every pose DOF except the translation along the axis."""
     label = _scan_label(scan)
@@ -506,21 +536,19 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm against the calibrated cylinder exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not the standard cylinder")
 
-    def fun(step):
-        P, _, _ = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
-        T_L_S = inv(P[0])
-        d = T_L_S[:3, 0]
-        o = P[0, :3, 3]
-        p = T_L_S[:3, :3] @ np.array([o[0], 0.0, 0.0]) + T_L_S[:3, 3]   # axis point nearest the laser origin
-        # Trace of the axis in the laser plane: direction angle in (x_L, z_L), height at x_L = 0.
-        t0 = -p[0] / d[0] if abs(d[0]) > 1e-9 else 0.0
-        q = p + t0 * d
-        return {"T_table_laser": np.einsum("ij,kjl->kil", T_table_stage, P), "axis_point_L": p, "axis_direction_L": d,
-                "trace_angle_deg": math.degrees(math.atan2(d[2], d[0])), "trace_height_mm": q[2], "normal_offset_mm": q[1],
-                "laser_tilt_deg": math.degrees(math.asin(min(1.0, abs(d[1])))),
-                "yaw_deg": math.degrees(math.atan2(d[1], d[0]))}
+    def fun_for(f):
+        return lambda step: _other_mount_figures(f, T_table_stage, step)
 
+    fun = fun_for(fit)
     vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    if radius_std > 0:
+        # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
+        # moves the trace height one to one) by refitting at radius + 1 std.
+        fit2 = _native.fit_cylinder_joint(x, z, th, st, poses0, centre, float(radius + radius_std), free_rot, free_tr,
+                                          [False] * 4, False, params.robust, params.max_iter, 50, list(prior))
+        v2 = fun_for(fit2)(np.zeros(np.asarray(fit2["covariance"]).shape[0]))
+        for k in std:
+            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v2[k]) - np.asarray(vals[k])) ** 2)
     held, free = _mount_dofs(free_rot, free_tr, K)
     held.append("the cylinder (centre line and radius are taken from the cross-section calibration)")
     held.append(f"roll about the rotation axis: estimated with a prior of {params.roll_prior_deg} deg about nominal "
@@ -602,7 +630,8 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         }
     }
     for sc in others:
-        ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p)
+        ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p,
+                                                             float(std["radius_mm"]) if p.fit_radius else 0.0)
         mounts_out[sc.mount] = {
             "archive": str(sc.path) if sc.path else "", "kind": sc.kind,
             "T_table_laser": ov["T_table_laser"], "T_table_laser_std": os_["T_table_laser"],
@@ -636,7 +665,6 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
             "residual_rms_mean_mm": float(np.mean(fits["rms"][rows])),
             "profile_index": rows, "theta_rad": xs.theta[rows], "centre_L_mm": fits["centre"][rows],
             "radius_mm": fits["radius"][rows], "radius_mm_std": fits["std"][rows, 2], "rms_mm": fits["rms"][rows],
-            "ellipse_semi_major_mm": fits["ellipse"][rows, 2],
         })
     joint = {
         "radius_mm": vals["radius_mm"], "radius_mm_std": std["radius_mm"],
