@@ -8,22 +8,40 @@
 //! last point before a step or an edge, lies on the local line of the points on at least one side.
 //!
 //! For profile point `q = (x_j, z_j)` (laser frame, mm), take the nearest `w` valid points on the
-//! left and the nearest `w` on the right (within `max_index_span` columns of `j`). Each side is
-//! fitted with a total-least-squares line (the principal axis of the side's points: centroid
-//! `m`, scatter `S = sum (p - m)(p - m)^T` with eigenvalues `l_max >= l_min`, direction `t` and
-//! normal `n`). The fit is *robust to one bad neighbour*: when the side's points do not all lie
-//! within the base threshold `tau = max(k_sigma * noise_mm, floor_mm)` of the full fit, each
-//! leave-one-out subset is fitted and the most consistent (smallest `l_min`) is used if it is
-//! consistent; an inconsistent side (one that straddles a step) gives no support.
+//! left and the nearest `w` on the right (within `max_index_span` columns of `j`), each side
+//! ordered nearest first.
 //!
-//! The side supports `q` when the perpendicular residual `r = |n . (q - m)|` satisfies
-//! `r <= max(k_sigma * noise_mm * sqrt(1 + 1/n_side + d^2 / l_max), floor_mm)`, where
-//! `d = t . (q - m)`: the square root is the standard error of a point extrapolated from a
-//! least-squares line (`sigma^2 (1/n + d^2/Sxx)`) combined with the noise of `q` itself, so the
-//! test keeps its false-rejection rate as `q` moves away from the side's centroid. A point is kept
-//! when at least one side supports it. A point with fewer than 2 valid neighbours on both sides
-//! cannot be verified and is removed (a lone return inside a dropout is almost always spurious).
+//! **Line test.** A set of neighbours is fitted with a total-least-squares line (the principal
+//! axis: centroid `m`, scatter eigenvalues `l_max >= l_min`, unit direction `t = (t_x, t_z)`,
+//! normal `n`). It supports a point `q` when the perpendicular residual `r = |n . (q - m)|`
+//! satisfies
+//! `r^2 <= max(s^2 (1 + 1/n_set + d^2 / l_max) + b^2, (floor_mm |t_x|)^2)`,
+//! with `d = t . (q - m)` and `s = k_sigma * noise_mm * |t_x|`. The scanner's noise (and its
+//! spikes) displace points in depth `z`; across a line of direction `t` a depth error `e` is a
+//! perpendicular error `e |n_z| = e |t_x|`, so every threshold is a depth threshold seen across
+//! the line (a steep line through a spike and its neighbour is held to the same depth tolerance as
+//! a flat one). `1 + 1/n + d^2/l_max` is the variance factor of a point extrapolated from a
+//! least-squares line plus the noise of `q` itself, so the test keeps its false-rejection rate as
+//! `q` moves away from the set. `b` is 0, except when the line fails on a set of 4 points or more
+//! that a parabola `u = a + b' s + c s^2` in the line's frame explains (every residual within
+//! `tau = max(k_sigma * noise_mm, floor_mm)`): then `b` is the parabola's prediction at `q`, the
+//! curvature bias of extrapolating a line (a cylinder near its silhouette); on a flat set it is
+//! only noise (~2.5 sigma for 4 points), so the test barely loosens there.
 //!
+//! **Support set of a side.** When the whole side lies on one line (sum of squared residuals
+//! `l_min <= tau^2`) it is the set. Otherwise the set grows from the two nearest neighbours
+//! outward while the set so far supports the next neighbour: the far points of a small feature (a
+//! hole bottom seen by three pixels) or beyond an edge do not silence the near ones. If that set
+//! stopped early and does not support `q`, the nearest neighbour may be the bad one (a spike
+//! beside a true point): the set is grown once more without it, provided it does not support that
+//! neighbour either (otherwise the retry would only extrapolate the same surface from farther).
+//!
+//! A point is kept when the support set of at least one side supports it. A point with fewer than
+//! 2 valid neighbours on both sides cannot be verified and is removed (a lone return inside a
+//! dropout is almost always spurious). Known limits: a hole bottom or ledge seen by 1-2 pixels is
+//! removed (it cannot be told from a spike), as can the last points before the silhouette of a
+//! strongly curved surface (grazing incidence, where curvature is not resolved by 4 noisy points).
+
 //! ## Statistical outliers ([`statistical_outliers`])
 //! `d_i` = mean distance of point i to its `k` nearest other points; with `mu`, `sigma` the mean
 //! and standard deviation of all `d_i`, point i is an outlier when `d_i > mu + std_ratio * sigma`.
@@ -60,7 +78,7 @@ pub struct SpikeParams {
     pub noise_mm: f64,
     /// Residual threshold in standard errors.
     pub k_sigma: f64,
-    /// Residual always accepted, mm (covers model error of a line on curved surfaces).
+    /// Depth residual always accepted, mm (covers model error of a line on curved surfaces).
     pub floor_mm: f64,
     /// Neighbours farther than this many columns from the point are ignored (dropout gaps).
     pub max_index_span: usize,
@@ -74,8 +92,11 @@ impl Default for SpikeParams {
 
 impl SpikeParams {
     fn validate(&self) -> Result<()> {
-        if self.window < 2 {
-            return Err(Error::input(format!("window = {}; expected >= 2 neighbours per side", self.window)));
+        if !(2..=MAX_WINDOW).contains(&self.window) {
+            return Err(Error::input(format!(
+                "window = {}; expected 2..={MAX_WINDOW} neighbours per side",
+                self.window
+            )));
         }
         for (name, v) in [("noise_mm", self.noise_mm), ("k_sigma", self.k_sigma), ("floor_mm", self.floor_mm)] {
             if !(v.is_finite() && v >= 0.0) {
@@ -95,103 +116,181 @@ impl SpikeParams {
     }
 }
 
-/// Running sums of 2-D points, so leave-one-out fits are a subtraction away.
-#[derive(Clone, Copy, Default)]
-struct Sums {
-    n: f64,
-    x: f64,
-    z: f64,
-    xx: f64,
-    xz: f64,
-    zz: f64,
-}
+/// Largest supported [`SpikeParams::window`] (neighbours are gathered in a stack buffer).
+pub const MAX_WINDOW: usize = 32;
 
-impl Sums {
-    fn add(&mut self, p: (f64, f64), sign: f64) {
-        self.n += sign;
-        self.x += sign * p.0;
-        self.z += sign * p.1;
-        self.xx += sign * p.0 * p.0;
-        self.xz += sign * p.0 * p.1;
-        self.zz += sign * p.1 * p.1;
-    }
-}
-
-/// Total-least-squares line of a few 2-D points.
+/// Total-least-squares line of a few profile points (coordinates relative to the tested point).
 struct Line {
     n: f64,
     mean: (f64, f64),
+    /// Unit direction (along the points); the normal is `(-dir.1, dir.0)`.
     dir: (f64, f64),
     l_max: f64,
-    l_min: f64,
+    /// Sum of squared perpendicular residuals.
+    sse: f64,
 }
 
 impl Line {
-    /// Fit from points directly (centred sums: accurate for coordinates of hundreds of mm).
-    fn fit(points: &[(f64, f64)], skip: Option<usize>, origin: (f64, f64)) -> Line {
-        let mut s = Sums::default();
-        for (i, p) in points.iter().enumerate() {
-            if Some(i) != skip {
-                s.add((p.0 - origin.0, p.1 - origin.1), 1.0);
-            }
+    /// `None` when the points coincide. One pass of raw sums is accurate here: coordinates are
+    /// relative to the tested point, so they are a few mm, not hundreds.
+    fn fit(points: &[(f64, f64)]) -> Option<Line> {
+        let n = points.len() as f64;
+        let (mut sx, mut sz, mut sxx, mut sxz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for p in points {
+            sx += p.0;
+            sz += p.1;
+            sxx += p.0 * p.0;
+            sxz += p.0 * p.1;
+            szz += p.1 * p.1;
         }
-        let (mx, mz) = (s.x / s.n, s.z / s.n);
-        let a = (s.xx - s.n * mx * mx).max(0.0);
-        let c = (s.zz - s.n * mz * mz).max(0.0);
-        let b = s.xz - s.n * mx * mz;
+        let (mx, mz) = (sx / n, sz / n);
+        let a = (sxx - sx * mx).max(0.0);
+        let b = sxz - sx * mz;
+        let c = (szz - sz * mz).max(0.0);
         let half = 0.5 * (a - c);
         let root = (half * half + b * b).sqrt();
         let l_max = 0.5 * (a + c) + root;
-        let l_min = (0.5 * (a + c) - root).max(0.0);
-        // eigenvector of l_max: (b, l_max - a) or (l_max - c, b), whichever is better conditioned
+        if l_max <= 1e-18 {
+            return None;
+        }
+        // eigenvector of l_max: (l_max - c, b) or (b, l_max - a), whichever is better conditioned
         let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
         let norm = (u * u + v * v).sqrt();
         let dir = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
-        Line { n: s.n, mean: (mx + origin.0, mz + origin.1), dir, l_max, l_min }
+        Some(Line { n, mean: (mx, mz), dir, l_max, sse: (0.5 * (a + c) - root).max(0.0) })
     }
 
-    /// (perpendicular residual, along-line offset) of `q`.
-    fn offsets(&self, q: (f64, f64)) -> (f64, f64) {
+    /// Coordinates of `q` in the line's frame: (along the line, across it) from the centroid.
+    fn local(&self, q: (f64, f64)) -> (f64, f64) {
         let (dx, dz) = (q.0 - self.mean.0, q.1 - self.mean.1);
-        ((-self.dir.1 * dx + self.dir.0 * dz).abs(), self.dir.0 * dx + self.dir.1 * dz)
+        (self.dir.0 * dx + self.dir.1 * dz, -self.dir.1 * dx + self.dir.0 * dz)
     }
 
-    fn max_residual(&self, points: &[(f64, f64)], skip: Option<usize>) -> f64 {
-        points
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| Some(*i) != skip)
-            .map(|(_, p)| self.offsets(*p).0)
-            .fold(0.0, f64::max)
+    /// Does the line support point `q`? The perpendicular residual is tested against the depth
+    /// noise seen across the line (`noise_mm * |n_z|`), with the line's extrapolation error, plus
+    /// `bias` (the curvature bias of a straight extrapolation, 0 if unknown), or the floor.
+    fn supports(&self, q: (f64, f64), p: &SpikeParams, bias: f64) -> bool {
+        let (d, r) = self.local(q);
+        let nz = self.dir.0.abs();
+        let ks = p.k_sigma * p.noise_mm * nz;
+        let noise2 = ks * ks * (1.0 + 1.0 / self.n + d * d / self.l_max);
+        let floor = p.floor_mm * nz;
+        r * r <= (noise2 + bias * bias).max(floor * floor)
     }
 }
 
-/// Does this side's local line support `q`? (module docs)
-fn side_supports(side: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
+/// Least-squares parabola `u = a + b t + c t^2` in a [`Line`]'s frame (t along, u across), for
+/// curved sides (a cylinder seen near its silhouette) where a line's extrapolation is biased.
+struct Parabola {
+    coef: Vector3<f64>,
+}
+
+impl Parabola {
+    fn fit(points: &[(f64, f64)], line: &Line) -> Option<Parabola> {
+        let mut xtx = Matrix3::zeros();
+        let mut xtu = Vector3::zeros();
+        for p in points {
+            let (t, u) = line.local(*p);
+            let row = Vector3::new(1.0, t, t * t);
+            xtx += row * row.transpose();
+            xtu += row * u;
+        }
+        Some(Parabola { coef: xtx.try_inverse()? * xtu })
+    }
+
+    fn residual(&self, line: &Line, q: (f64, f64)) -> f64 {
+        let (t, u) = line.local(q);
+        (u - self.coef[0] - self.coef[1] * t - self.coef[2] * t * t).abs()
+    }
+
+    /// The parabola's prediction at `q` across the line: the bias of a straight extrapolation.
+    fn bias_at(&self, line: &Line, q: (f64, f64)) -> f64 {
+        let (t, _) = line.local(q);
+        self.coef[0] + self.coef[1] * t + self.coef[2] * t * t
+    }
+}
+
+/// Base consistency threshold `tau = max(k_sigma * noise_mm, floor_mm)`.
+fn base_threshold(p: &SpikeParams) -> f64 {
+    (p.k_sigma * p.noise_mm).max(p.floor_mm)
+}
+
+/// Does a set of neighbours (2 points or more, one smooth surface) support point `q`?
+///
+/// Its line decides. When the line misses and the set has 4 points or more that a parabola
+/// explains, the threshold is widened by the parabola's prediction at `q` (the curvature bias of
+/// extrapolating a line): on a curved side (a cylinder near its silhouette) that is the bias, on
+/// a flat side only noise (~2.5 sigma for 4 points), so the test barely loosens there.
+fn set_supports(points: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
+    Line::fit(points).is_some_and(|line| fitted_set_supports(points, &line, q, p))
+}
+
+/// [`set_supports`] with the set's line already fitted.
+fn fitted_set_supports(points: &[(f64, f64)], line: &Line, q: (f64, f64), p: &SpikeParams) -> bool {
+    if line.supports(q, p, 0.0) {
+        return true;
+    }
+    if points.len() < 4 {
+        return false;
+    }
+    let base = base_threshold(p);
+    match Parabola::fit(points, line) {
+        Some(par) if points.iter().all(|&o| par.residual(line, o) <= base) => {
+            line.supports(q, p, par.bias_at(line, q))
+        }
+        _ => false,
+    }
+}
+
+/// Grow a support set from `side[start]`, `side[start + 1]` outward: the next neighbour joins
+/// while the set so far supports it. Returns the set's size (the set is `buf[..size]`), its
+/// line when the whole rest was taken at once, and whether it took every remaining neighbour.
+fn grow(
+    side: &[(f64, f64)],
+    start: usize,
+    p: &SpikeParams,
+    buf: &mut [(f64, f64); MAX_WINDOW],
+) -> (usize, Option<Line>, bool) {
+    let rest = &side[start..];
+    buf[..rest.len()].copy_from_slice(rest);
+    let base = base_threshold(p);
+    // the sum of squared residuals bounds each one: a whole side on one line is settled by one
+    // fit (the usual case)
+    if let Some(line) = Line::fit(rest) {
+        if line.sse <= base * base {
+            return (rest.len(), Some(line), true);
+        }
+    }
+    let mut n = 2;
+    while n < rest.len() && set_supports(&buf[..n], rest[n], p) {
+        n += 1;
+    }
+    (n, None, n == rest.len())
+}
+
+/// Does this side (neighbours nearest first, relative to the tested point) support it?
+/// (module docs: the support set of a side)
+fn side_supports(side: &[(f64, f64)], p: &SpikeParams) -> bool {
     if side.len() < 2 {
         return false;
     }
-    let base = (p.k_sigma * p.noise_mm).max(p.floor_mm);
-    let full = Line::fit(side, None, q);
-    // l_min is the sum of squared residuals, so l_min <= base^2 bounds each one: the cheap test
-    // settles the usual case without a pass over the residuals.
-    let line = if full.l_min <= base * base || full.max_residual(side, None) <= base {
-        full
-    } else if side.len() >= 3 {
-        let best = (0..side.len())
-            .map(|skip| (skip, Line::fit(side, Some(skip), q)))
-            .min_by(|a, b| a.1.l_min.total_cmp(&b.1.l_min));
-        match best {
-            Some((skip, l)) if l.max_residual(side, Some(skip)) <= base => l,
-            _ => return false,
-        }
-    } else {
-        return false;
+    let origin = (0.0, 0.0);
+    let mut buf = [(0.0, 0.0); MAX_WINDOW];
+    let (n, line, whole) = grow(side, 0, p, &mut buf);
+    let first = match &line {
+        Some(l) => fitted_set_supports(&buf[..n], l, origin, p),
+        None => set_supports(&buf[..n], origin, p),
     };
-    let (r, d) = line.offsets(q);
-    let extrapolation = if line.l_max > 0.0 { 1.0 / line.n + d * d / line.l_max } else { 1.0 };
-    let ks = p.k_sigma * p.noise_mm;
-    r * r <= (ks * ks * (1.0 + extrapolation)).max(p.floor_mm * p.floor_mm)
+    if first {
+        return true;
+    }
+    if whole || side.len() < 3 {
+        return false;
+    }
+    let (n, _, _) = grow(side, 1, p, &mut buf);
+    // only if the nearest neighbour really is the odd one out: otherwise the retry would just
+    // extrapolate the same surface from farther away, with a looser threshold
+    !set_supports(&buf[..n], side[0], p) && set_supports(&buf[..n], origin, p)
 }
 
 /// Keep mask of one profile (valid points in column order).
@@ -205,27 +304,31 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             pts.push((xv, zv));
         }
     }
-    let mut side: Vec<(f64, f64)> = Vec::with_capacity(p.window);
+    let mut side = [(0.0, 0.0); MAX_WINDOW];
     for v in 0..pts.len() {
-        let j = cols[v];
-        side.clear();
-        side.extend(
-            (v.saturating_sub(p.window)..v)
-                .rev()
-                .take_while(|&u| j - cols[u] <= p.max_index_span)
-                .map(|u| pts[u]),
-        );
-        if side_supports(&side, pts[v], p) {
+        let (j, q) = (cols[v], pts[v]);
+        // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm
+        let mut n = 0;
+        for u in (v.saturating_sub(p.window)..v).rev() {
+            if j - cols[u] > p.max_index_span {
+                break;
+            }
+            side[n] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            n += 1;
+        }
+        if side_supports(&side[..n], p) {
             keep[j] = true;
             continue;
         }
-        side.clear();
-        side.extend(
-            (v + 1..(v + 1 + p.window).min(pts.len()))
-                .take_while(|&u| cols[u] - j <= p.max_index_span)
-                .map(|u| pts[u]),
-        );
-        keep[j] = side_supports(&side, pts[v], p);
+        n = 0;
+        for u in v + 1..(v + 1 + p.window).min(pts.len()) {
+            if cols[u] - j > p.max_index_span {
+                break;
+            }
+            side[n] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            n += 1;
+        }
+        keep[j] = side_supports(&side[..n], p);
     }
 }
 
@@ -503,8 +606,8 @@ mod tests {
             let expect = valid && j != 50;
             assert_eq!(keep[j], expect, "point {j}");
         }
-        // a sharp corner: horizontal then vertical, every point has support on one side
-        let xs: Vec<f64> = (0..20).map(|j| j as f64).chain((0..20).map(|_| 20.0)).collect();
+        // a sharp corner: horizontal then a 70 degree wall, every point has support on one side
+        let xs: Vec<f64> = (0..20).map(|j| j as f64).chain((0..20).map(|j| 20.0 + 0.364 * (1 + j) as f64)).collect();
         let zs: Vec<f64> = (0..20).map(|_| 0.0).chain((0..20).map(|j| 1.0 + j as f64)).collect();
         let keep = spike_mask(&xs, &zs, 1, xs.len(), &params).unwrap();
         assert!(keep.iter().all(|&k| k));
