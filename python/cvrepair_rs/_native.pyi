@@ -105,9 +105,12 @@ def spike_filter(
 ) -> npt.NDArray[np.bool_]:
     """Keep mask (M, P) of the spike / mixed-pixel filter along each profile (laser frame, mm).
 
-    A point is kept when the robust TLS line of its `window` valid neighbours on at least one
-    side passes within max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm) of it.
-    NaN points are never kept; points with < 2 neighbours on both sides are removed.
+    A point is kept when the support set of its valid neighbours on at least one side (up to
+    `window` points within `max_index_span` columns, grown outward from the nearest while it
+    stays one surface) predicts its depth within k_sigma standard errors of noise_mm (sigma of
+    the depth noise, include quantization; extrapolation error and curvature bias included) or
+    within floor_mm. NaN points are never kept; points with < 2 neighbours on both sides, and
+    hole bottoms seen by 1-2 pixels, are removed.
     """
 
 def statistical_outliers(

@@ -432,11 +432,13 @@ fn transform_points<'py>(
 
 /// Keep mask of the spike / mixed-pixel filter along each profile (laser frame, mm).
 ///
-/// `x`, `z`: (M, P) float32/float64, NaN = invalid (never kept). A point is kept when the
-/// total-least-squares line of its `window` nearest valid neighbours on at least one side (within
-/// `max_index_span` columns, robust to one bad neighbour) passes within
-/// `max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm)` of it. `noise_mm` is the depth
-/// noise sigma (include quantization). Returns keep (M, P) bool. Parallel, GIL released.
+/// `x`, `z`: (M, P) float32/float64, NaN = invalid (never kept). A point is kept when the support
+/// set of its valid neighbours on at least one side (up to `window` points within
+/// `max_index_span` columns, grown outward from the nearest while it stays one surface) predicts
+/// it within `k_sigma` standard errors of the depth noise `noise_mm` (sigma, include
+/// quantization; extrapolation error and curvature bias included) or within `floor_mm` in
+/// depth. See the `cvrepair::filters` docs for the math. Returns keep (M, P) bool. Parallel, GIL
+/// released.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
 #[pyo3(signature = (x, z, noise_mm, k_sigma = 4.0, floor_mm = 0.05, window = 4, max_index_span = 12))]
