@@ -80,13 +80,15 @@ def main() -> None:
           f"{len(origins)} rays; {num_threads()} rayon threads")
 
     t_rs, (toi, face, _) = best_of(lambda: cast_rays(mesh, origins, directions, 1000.0), args.repeats)
-    rate_rs = len(origins) / t_rs
-    print(f"cvrepair cast_rays        : {rate_rs / 1e6:8.3f} M rays/s  ({np.isfinite(toi).mean():.1%} hit)")
+    rate_rs = len(origins) / t_rs.wall
+    idle_rs = len(origins) / (t_rs.cpu / num_threads())
+    print(f"cvrepair cast_rays        : {rate_rs / 1e6:8.3f} M rays/s  ({np.isfinite(toi).mean():.1%} hit; "
+          f"idle-core estimate from CPU time {idle_rs / 1e6:.3f} M rays/s)")
 
     def compare(name, intersector, n):
         o, d = origins[:n], directions[:n]
         t, (loc, ray_idx, tri) = best_of(lambda: intersector.intersects_location(o, d, multiple_hits=False), 1)
-        rate = n / t
+        rate = n / t.wall
         dist = np.full(n, np.nan)
         dist[ray_idx] = np.linalg.norm(loc - o[ray_idx], axis=1)
         same_hits = np.array_equal(np.isnan(dist), np.isnan(toi[:n]))

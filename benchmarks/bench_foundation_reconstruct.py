@@ -81,15 +81,25 @@ def main() -> None:
 
     err = float(np.max(np.abs(rs[0] - ref[0])))
     same_provenance = all(np.array_equal(a, b) for a, b in zip(rs[1:], ref[1:]))
+    threads = num_threads()
     print(f"max |rust - numpy| = {err:.3e} mm, provenance identical: {same_provenance}")
-    print(f"rust  laser_to_frame           : {t_rs * 1e3:8.1f} ms  {n_valid / t_rs / 1e6:7.1f} M points/s")
-    print(f"rust  spike_filter             : {t_spike * 1e3:8.1f} ms  {x.size / t_spike / 1e6:7.1f} M points/s")
-    print(f"rust  spike_filter + chain     : {t_rs_f * 1e3:8.1f} ms  {n_valid / t_rs_f / 1e6:7.1f} M points/s "
-          f"({len(rs_f[0])} kept)")
-    print(f"numpy chain (vectorised)       : {t_np * 1e3:8.1f} ms  {n_valid / t_np / 1e6:7.1f} M points/s")
-    print(f"ratio rust/numpy, chain only   : {t_np / t_rs:6.1f} x")
-    print(f"ratio rust(filter+chain)/numpy : {t_np / t_rs_f:6.1f} x  (numpy without any filter)")
+    print("                                  wall clock                | CPU time / threads (idle-core estimate)")
 
+    def row(name, t, n):
+        print(f"{name:31s}: {t.wall * 1e3:8.1f} ms {n / t.wall / 1e6:7.1f} M points/s | "
+              f"{n / (t.cpu / threads) / 1e6:7.1f} M points/s")
+
+    row("rust  laser_to_frame", t_rs, n_valid)
+    row("rust  spike_filter", t_spike, x.size)
+    row("rust  spike_filter + chain", t_rs_f, n_valid)
+    # numpy runs on one thread: its CPU time is its idle-core wall time
+    print(f"{'numpy chain (vectorised)':31s}: {t_np.wall * 1e3:8.1f} ms {n_valid / t_np.wall / 1e6:7.1f} M points/s | "
+          f"{n_valid / t_np.cpu / 1e6:7.1f} M points/s")
+    print(f"kept after spike filter: {len(rs_f[0])} of {n_valid}")
+    print(f"ratio rust/numpy, chain only   : {t_np.wall / t_rs.wall:6.1f} x wall, "
+          f"{t_np.cpu / (t_rs.cpu / threads):6.1f} x idle-core estimate")
+    print(f"ratio rust(filter+chain)/numpy : {t_np.wall / t_rs_f.wall:6.1f} x wall, "
+          f"{t_np.cpu / (t_rs_f.cpu / threads):6.1f} x idle-core estimate (numpy without any filter)")
 
 if __name__ == "__main__":
     main()
