@@ -17,8 +17,12 @@ pub fn points_slice<'a>(arr: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyRes
             "{what}: expected an (N, 3) float64 array of points in mm, got shape {shape:?}"
         )));
     }
-    arr.as_slice().map_err(|_| {
-        InputError::new_err(format!("{what}: expected a C-contiguous (N, 3) float64 array"))
+    // `as_slice` also accepts Fortran-ordered arrays, whose memory is not row-major.
+    let c_order = if arr.is_c_contiguous() { arr.as_slice().ok() } else { None };
+    c_order.ok_or_else(|| {
+        InputError::new_err(format!(
+            "{what}: expected a C-contiguous (N, 3) float64 array (np.ascontiguousarray)"
+        ))
     })
 }
 
