@@ -181,9 +181,8 @@ def profile_fits(scan: Scan, radius_mm: float, params: CalibrationParams) -> dic
     Profiles with too few valid points or a failed fit are marked ``ok = False``; their numbers
     are 0, never NaN. (The paper's constrained ellipses E_s are fitted only where its method
     needs them, near the ends A and B of E_i's major axis.)"""
-    x = np.ascontiguousarray(scan.x, dtype=np.float64)
-    z = np.ascontiguousarray(scan.z, dtype=np.float64)
-    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 30, params.min_points_per_profile)
+    x, z, _, _ = _grid(scan)
+    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 15, params.min_points_per_profile)
     return {"centre": circ["params"][:, :2], "radius": circ["params"][:, 2], "std": circ["std"], "rms": circ["rms"],
             "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": circ["ok"], "inliers": circ["inliers"],
             "n_valid": scan.valid.sum(axis=1), "profile_robust": params.profile_robust,
@@ -194,9 +193,10 @@ def _semi_major_near(scan: Scan, fits: dict[str, Any], rows: np.ndarray, i: int,
     """Median semi-major axis of the constrained ellipses E_s (semi-minor = radius) of the
     profiles within +-win of station row i."""
     j = rows[np.arange(i - win, i + win + 1) % rows.size]
-    x = np.ascontiguousarray(scan.x[j], dtype=np.float64)
-    z = np.ascontiguousarray(scan.z[j], dtype=np.float64)
-    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 30, fits["min_points"])
+    step = max(1, scan.points_per_profile // 256)  # ~256 points per profile are plenty for a semi-axis
+    x = np.ascontiguousarray(scan.x[j, ::step], dtype=np.float64)
+    z = np.ascontiguousarray(scan.z[j, ::step], dtype=np.float64)
+    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 15, fits["min_points"])
     a = e["params"][e["ok"], 2]
     return float(np.median(a)) if a.size else float(radius_mm)
 
@@ -375,9 +375,18 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
 
 # --------------------------------------------------------------------------- joint estimator
 
+_GRIDS: dict[int, tuple] = {}
+
+
 def _grid(scan: Scan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    return (np.ascontiguousarray(scan.x, dtype=np.float64), np.ascontiguousarray(scan.z, dtype=np.float64),
-            np.ascontiguousarray(scan.theta, dtype=np.float64), np.ascontiguousarray(scan.station, dtype=np.int64))
+    """float64 C-contiguous (x, z, theta, station) of a scan, converted once per calibrate call."""
+    key = id(scan)
+    hit = _GRIDS.get(key)
+    if hit is None or hit[0] is not scan:
+        hit = (scan, np.ascontiguousarray(scan.x, dtype=np.float64), np.ascontiguousarray(scan.z, dtype=np.float64),
+               np.ascontiguousarray(scan.theta, dtype=np.float64), np.ascontiguousarray(scan.station, dtype=np.int64))
+        _GRIDS[key] = hit
+    return hit[1:]
 
 
 def _cross_section_init(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndarray], radius0: float):
@@ -459,7 +468,7 @@ def _joint(x, z, th, st, poses, centre, radius, free_rot, free_tr, free_centre, 
                                             params.max_iter, 50, list(prior))
         poses = np.ascontiguousarray(coarse["T_stage_laser"])
         args = (list(map(float, coarse["centre"])), float(coarse["radius"])) + args[2:]
-    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 6, 50, list(prior))
+    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 2, 50, list(prior))
 
 
 def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationParams):
@@ -557,13 +566,18 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
     vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
     if radius_std > 0:
         # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
-        # moves the trace height one to one) by refitting at radius + 1 std.
-        fit2 = _native.fit_cylinder_joint(x, z, th, st, np.ascontiguousarray(fit["T_stage_laser"]), centre,
-                                          float(radius + radius_std), free_rot, free_tr, [False] * 4, False, params.robust,
-                                          4, 50, list(prior))
-        v2 = fun_for(fit2)(np.zeros(np.asarray(fit2["covariance"]).shape[0]))
+        # moves the trace height one to one): the difference of two warm-started refits, at r and
+        # r + 1 std, on every few profiles (a sensitivity, so a subsample suffices).
+        sub = slice(None, None, max(1, x.shape[0] // 300))
+        xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
+        start = np.ascontiguousarray(fit["T_stage_laser"])
+        v = []
+        for r_try in (radius, radius + radius_std):
+            f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, centre, float(r_try), free_rot, free_tr, [False] * 4,
+                                            False, params.robust, 6, 50, list(prior))
+            v.append(fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0])))
         for k in std:
-            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v2[k]) - np.asarray(vals[k])) ** 2)
+            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v[1][k]) - np.asarray(v[0][k])) ** 2)
     held, free = _mount_dofs(free_rot, free_tr, K)
     held.append("the cylinder (centre line and radius are taken from the cross-section calibration)")
     held.append(f"roll about the rotation axis: estimated with a prior of {params.roll_prior_deg} deg about nominal "
@@ -572,6 +586,17 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
 
 
 # ----------------------------------------------------------------------------------- public
+
+def _profile_subset(scan: Scan, stride: int) -> Scan:
+    """Every ``stride``-th profile of ``scan`` (same poses and metadata)."""
+    if stride <= 1:
+        return scan
+    import dataclasses
+
+    sl = slice(None, None, stride)
+    return dataclasses.replace(scan, x=scan.x[sl], z=scan.z[sl], t=scan.t[sl], theta=scan.theta[sl],
+                               station=scan.station[sl], intensity=None if scan.intensity is None else scan.intensity[sl])
+
 
 def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.ndarray, T_stage_part0: np.ndarray,
                      radius_mm: float) -> dict[str, np.ndarray]:
@@ -590,12 +615,13 @@ def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.nd
 def compensation_summary(dev: np.ndarray, profile: np.ndarray, n_profiles: int) -> dict[str, float]:
     """Systematic radial deviation: the RMS over profiles of each profile's median deviation
     (the scanner noise averages out; what remains is mis-calibration), plus the point RMS."""
-    med = np.zeros(n_profiles)
-    cnt = np.bincount(profile, minlength=n_profiles)
-    order = np.argsort(profile, kind="stable")
-    splits = np.split(dev[order], np.cumsum(cnt)[:-1])
-    used = [i for i, s in enumerate(splits) if s.size]
-    med = np.array([np.median(splits[i]) for i in used])
+    # Per-profile medians from one lexicographic sort (profile, deviation).
+    order = np.lexsort((dev, profile))
+    p_sorted, d_sorted = profile[order], dev[order]
+    starts = np.flatnonzero(np.r_[True, p_sorted[1:] != p_sorted[:-1]])
+    ends = np.r_[starts[1:], p_sorted.size]
+    lo, hi = (starts + ends - 1) // 2, (starts + ends) // 2
+    med = 0.5 * (d_sorted[lo] + d_sorted[hi])
     inl = np.abs(dev - np.median(dev)) < 5 * 1.4826 * np.median(np.abs(dev - np.median(dev))) + 1e-9
     return {"systematic_rms_mm": float(np.sqrt(np.mean(med ** 2))), "max_abs_profile_median_mm": float(np.abs(med).max()),
             "point_rms_mm": float(np.sqrt(np.mean(dev[inl] ** 2)))}
@@ -666,10 +692,12 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     # Compensation on every scan: nominal chain vs calibrated chain.
     comp = {}
     for sc in items:
-        before = radial_deviation(sc, sc.T_table_laser_nominal, np.eye(4), sc.T_stage_part0_nominal, float(radius_mm))
-        after = radial_deviation(sc, mounts_out[sc.mount]["T_table_laser"], T_table_stage, T_stage_part0, float(radius_mm))
-        b = compensation_summary(before["deviation"], before["profile"], sc.num_profiles)
-        a = compensation_summary(after["deviation"], after["profile"], sc.num_profiles)
+        # A summary statistic: at most ~600 evenly spaced profiles are enough.
+        sub = _profile_subset(sc, max(1, sc.num_profiles // 600))
+        before = radial_deviation(sub, sub.T_table_laser_nominal, np.eye(4), sub.T_stage_part0_nominal, float(radius_mm))
+        after = radial_deviation(sub, mounts_out[sc.mount]["T_table_laser"], T_table_stage, T_stage_part0, float(radius_mm))
+        b = compensation_summary(before["deviation"], before["profile"], sub.num_profiles)
+        a = compensation_summary(after["deviation"], after["profile"], sub.num_profiles)
         comp[sc.mount] = {"before": b, "after": a,
                           "reduction": 1.0 - a["systematic_rms_mm"] / b["systematic_rms_mm"] if b["systematic_rms_mm"] > 0 else 0.0}
     station_fits = []
@@ -716,6 +744,7 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         "methods": {"joint": joint, "paper": paper_out},
         "compensation": comp,
     }
+    _GRIDS.clear()
     return _clean(out)
 
 

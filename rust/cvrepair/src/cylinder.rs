@@ -220,6 +220,28 @@ fn point_residual_3d(
     (rho - radius, j, g, ny, st.r1.cross(&n_s))
 }
 
+/// In-plane residual `f / g` only (no Jacobian): the cost, scale and residual passes.
+#[inline]
+fn point_value(st: &StationPrep, ct: f64, stt: f64, x: f64, z: f64, centre: &[f64; 4], u: &Vector3<f64>, radius: f64) -> f64 {
+    let p_s = st.r0 * x + st.r2 * z + st.t;
+    let q = Vector3::new(p_s.x, ct * p_s.y + stt * p_s.z, -stt * p_s.y + ct * p_s.z);
+    let w = Vector3::new(q.x, q.y - centre[0], q.z - centre[1]);
+    let a = w.dot(u);
+    let perp = w - u * a;
+    let rho2 = perp.norm_squared();
+    let rho = rho2.sqrt().max(1e-300);
+    // n_S . y_L with n = perp / rho, n_S = Rx(theta) n.
+    let ny = (perp.x * st.r1.x + (ct * perp.y - stt * perp.z) * st.r1.y + (stt * perp.y + ct * perp.z) * st.r1.z) / rho;
+    let g = (1.0 - ny * ny).max(1e-4).sqrt();
+    (rho - radius) / g
+}
+
+/// Unit direction of the centre line `(1, w_y, w_z)`.
+#[inline]
+fn centre_dir(centre: &[f64; 4]) -> Vector3<f64> {
+    Vector3::new(1.0, centre[2], centre[3]).normalize()
+}
+
 /// In-plane residual `f / g` and its Jacobian, including the change of `g` with the pose
 /// rotation (without it the Gauss-Newton fixed point is not the minimum of the in-plane cost and
 /// a tilted cross-section laser comes out biased).
@@ -371,6 +393,7 @@ fn accumulate(
 /// All residuals (NaN for invalid points), in grid order.
 fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> Vec<f64> {
     let st = prep(model, pivots);
+    let u = centre_dir(&model.centre);
     let p = profiles.p;
     let mut out = vec![f64::NAN; profiles.m * p];
     out.par_chunks_mut(p.max(1)).enumerate().for_each(|(i, row)| {
@@ -380,7 +403,7 @@ fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> 
             let j = i * p + jj;
             let (x, z) = (profiles.x[j], profiles.z[j]);
             if x.is_finite() && z.is_finite() {
-                *r = point_residual(s, ct, stt, x, z, &model.centre, model.radius).0;
+                *r = point_value(s, ct, stt, x, z, &model.centre, &u, model.radius);
             }
         }
     });
@@ -393,6 +416,8 @@ fn robust_scale_sampled(profiles: &Profiles<'_>, model: &CylinderModel, pivots: 
     let n_valid_est = profiles.x.iter().step_by(97).filter(|v| v.is_finite()).count() * 97;
     let stride = (n_valid_est / 200_000).max(1);
     let st = prep(model, pivots);
+    let u = centre_dir(&model.centre);
+    let u = &u;
     let p = profiles.p;
     let mut sample: Vec<f64> = (0..profiles.m)
         .into_par_iter()
@@ -402,7 +427,7 @@ fn robust_scale_sampled(profiles: &Profiles<'_>, model: &CylinderModel, pivots: 
             let (stt, ct) = profiles.theta[i].sin_cos();
             (i * p..(i + 1) * p).filter_map(move |j| {
                 let (x, z) = (profiles.x[j], profiles.z[j]);
-                (x.is_finite() && z.is_finite()).then(|| point_residual(s, ct, stt, x, z, &model.centre, model.radius).0.abs())
+                (x.is_finite() && z.is_finite()).then(|| point_value(s, ct, stt, x, z, &model.centre, u, model.radius).abs())
             })
         })
         .collect();
@@ -624,6 +649,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
 /// Weighted cost only (no Jacobian): used to test LM trial steps cheaply.
 fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64], robust: Robust, scale: f64) -> ((), (), f64) {
     let st = prep(model, pivots);
+    let u = centre_dir(&model.centre);
     let p = profiles.p;
     let cost = (0..profiles.m)
         .into_par_iter()
@@ -634,7 +660,7 @@ fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: 
             for j in i * p..(i + 1) * p {
                 let (x, z) = (profiles.x[j], profiles.z[j]);
                 if x.is_finite() && z.is_finite() {
-                    let r = point_residual(s, ct, stt, x, z, &model.centre, model.radius).0;
+                    let r = point_value(s, ct, stt, x, z, &model.centre, &u, model.radius);
                     c += robust.weight(r, scale) * r * r;
                 }
             }
@@ -857,6 +883,28 @@ mod in_plane_jacobian_check {
             let (f1, _) = point_residual(&prep(&m2, &pivots)[0], ct, stt, x, z, &m2.centre, m2.radius);
             let fd = (f1 - f0) / h;
             assert!((fd - j[k]).abs() < 0.03 * fd.abs() + 1e-4, "omega {k}: fd {fd} analytic {}", j[k]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod value_check {
+    use super::*;
+
+    #[test]
+    fn value_only_residual_equals_the_full_one() {
+        let mut t = Matrix4::identity();
+        t.fixed_view_mut::<3, 3>(0, 0).copy_from(Rotation3::from_euler_angles(0.02, -0.05, 0.03).matrix());
+        t[(0, 3)] = 40.0;
+        t[(2, 3)] = 20.0;
+        let model = CylinderModel { t_stage_laser: vec![t], centre: [0.3, -0.2, 0.004, -0.002], radius: 25.0 };
+        let st = prep(&model, &[40.0]);
+        let u = centre_dir(&model.centre);
+        for (x, z, th) in [(3.0, -15.0, 0.3), (-12.0, -21.0, 2.0), (20.0, -33.0, 4.5)] {
+            let (stt, ct) = f64::sin_cos(th);
+            let full = point_residual(&st[0], ct, stt, x, z, &model.centre, model.radius).0;
+            let fast = point_value(&st[0], ct, stt, x, z, &model.centre, &u, model.radius);
+            assert!((full - fast).abs() < 1e-12, "{full} vs {fast}");
         }
     }
 }
