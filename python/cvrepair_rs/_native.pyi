@@ -81,16 +81,49 @@ def laser_to_frame(
     T_table_stage: npt.NDArray[np.float64],
     T_stage_part0: npt.NDArray[np.float64],
     frame: str = "part",
+    keep: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.int32]]:
     """Laser profile points (x, z (M, P) mm, NaN = invalid, dropped) to frame
     "laser" | "table" | "stage" | "part" per CONVENTIONS:
     p_P = inv(T_stage_part0) @ Rx(-theta) @ inv(T_table_stage) @ T_table_laser[station] @ (x, 0, z).
     theta (M,) rad; station (M,) index into T_table_laser (K, 4, 4). Returns (points (N, 3) mm,
-    profile (N,), index in profile (N,), station (N,)) in profile order.
+    profile (N,), index in profile (N,), station (N,)) in profile order. keep (M, P) bool
+    (e.g. from spike_filter) also drops the points where it is False.
     """
 
 def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """p_a = T_a_b @ p_b for (N, 3) points in mm (parallel)."""
+
+def spike_filter(
+    x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    noise_mm: float,
+    k_sigma: float = 4.0,
+    floor_mm: float = 0.05,
+    window: int = 4,
+    max_index_span: int = 12,
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (M, P) of the spike / mixed-pixel filter along each profile (laser frame, mm).
+
+    A point is kept when the robust TLS line of its `window` valid neighbours on at least one
+    side passes within max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm) of it.
+    NaN points are never kept; points with < 2 neighbours on both sides are removed.
+    """
+
+def statistical_outliers(
+    points: npt.NDArray[np.float64], k: int = 16, std_ratio: float = 2.0
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (N,): mean distance to k nearest others <= mean + std_ratio * std (mm)."""
+
+def voxel_downsample(points: npt.NDArray[np.float64], voxel_mm: float) -> npt.NDArray[np.int64]:
+    """Increasing indices of one point per occupied voxel (origin-aligned grid, edge voxel_mm);
+    the point nearest its voxel's centroid."""
+
+def estimate_normals(
+    points: npt.NDArray[np.float64], viewpoints: npt.NDArray[np.float64], k: int = 16
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """k-NN PCA normals (N, 3), oriented toward viewpoints ((3,) or (N, 3), mm, same frame),
+    and surface variation (N,) = l_min / trace (0 on a plane)."""
 
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
