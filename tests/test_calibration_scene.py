@@ -118,3 +118,21 @@ def test_calibration_json_round_trip_and_contents(simulated, tmp_path):
     paper = raw["methods"]["paper"]
     np.testing.assert_allclose(paper["eccentricity_mm"], xs.truth["eccentricity_mm"], atol=0.02)
     assert abs(paper["alpha_rc_deg"] - xs.truth["alpha_rc_deg"]) < 0.02
+
+
+def test_reconstruction_with_calibration_json_puts_the_cylinder_on_its_radius(simulated, tmp_path):
+    """The calibration written to disk, resolved by the reconstruction's own pose lookup
+    (``reconstruct.poses_for``), reconstructs the longitudinal scan onto the nominal radius."""
+    from cvrepair_rs.reconstruct import poses_for, reconstruct
+
+    cal, xs, lo = _run(simulated, "paper", 0, {})
+    loaded = load_calibration(write_calibration(tmp_path / "calibration.json", cal))
+    for scan in (lo, xs):
+        poses = poses_for(scan, loaded)
+        cloud = reconstruct(scan, frame="part", T_table_laser=poses.T_table_laser, T_table_stage=poses.T_table_stage,
+                            T_stage_part0=poses.T_stage_part0)
+        dev = np.hypot(cloud.points[:, 1], cloud.points[:, 2]) - 25.0
+        nominal = reconstruct(scan, frame="part")
+        dev0 = np.hypot(nominal.points[:, 1], nominal.points[:, 2]) - 25.0
+        assert abs(np.median(dev)) < 0.01 and np.percentile(np.abs(dev), 90) < 0.2, scan.mount
+        assert np.percentile(np.abs(dev0), 90) > 0.5
