@@ -54,7 +54,8 @@ def test_misalignment_radius_and_axis_within_tolerance(simulated, preset, seed, 
     assert abs(t["angle_deg"] - ang) <= 0.01
     assert abs(t["height_mm"] - height) <= 0.02
     assert abs(t["normal_offset_mm"] - normal) <= 3 * t["normal_offset_mm_std"]
-    assert abs(ml["laser_tilt_deg"] - lo.truth["laser_tilt_deg"]) <= max(3 * ml["laser_tilt_deg_std"], 0.01)
+    # Its tilt out of the laser plane (second order, like the normal offset): see the std test.
+    assert abs(ml["laser_tilt_deg"] - lo.truth["laser_tilt_deg"]) < 0.3
     # The per-mount poses are rigid, one per station, and the held DOFs are reported.
     assert np.array(m["T_table_laser"]).shape == (3, 4, 4) and np.array(ml["T_table_laser"]).shape == (1, 4, 4)
     assert any("along the axis" in h for h in ml["held_dofs"])
@@ -75,6 +76,7 @@ def test_reported_std_is_consistent_with_actual_error_over_seeds(simulated):
         ang, height, _ = _axis_trace_truth(lo)
         z.append((ml["axis_trace"]["angle_deg"] - ang) / ml["axis_trace"]["angle_deg_std"])
         z.append((ml["axis_trace"]["height_mm"] - height) / ml["axis_trace"]["height_mm_std"])
+        z.append((ml["laser_tilt_deg"] - lo.truth["laser_tilt_deg"]) / ml["laser_tilt_deg_std"])
     z = np.array(z)
     assert np.all(np.abs(z) < 4.0), z
     assert 0.3 < np.sqrt(np.mean(z ** 2)) < 2.0, z

@@ -55,7 +55,7 @@ class CalibrationParams(BaseModel):
     min_revolution: float = Field(0.25, gt=0, le=1, description="fewest revolutions per station (0.25 = a quarter turn)")
     max_residual_mm: float = Field(0.5, gt=0, description="robust residual scale above which the surface is 'not a cylinder', mm")
     max_iter: int = Field(30, ge=1, le=500, description="joint Levenberg-Marquardt iterations")
-    tilt_prior_deg: float = Field(1.0, ge=0, description=(
+    tilt_prior_deg: float = Field(0.5, ge=0, description=(
         "prior std of the cross-section laser's tilt about its nominal pose (the mount's tolerance), deg; 0 = none. "
         "A cross-section sees the tilt only to second order, where it trades off against the radius"))
     roll_prior_deg: float = Field(0.5, gt=0, description=(
@@ -530,7 +530,7 @@ def _other_mount_figures(fit: dict[str, Any], T_table_stage: np.ndarray, step: n
 
 
 def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float,
-                           params: CalibrationParams, radius_std: float = 0.0):
+                           params: CalibrationParams, cylinder_cov: np.ndarray | None = None):
     """Refine ``T_table_laser`` of a mount from its scan of the same cylinder (known from the
     cross-section): every pose DOF except the translation along the axis."""
     label = _scan_label(scan)
@@ -564,20 +564,38 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
 
     fun = fun_for(fit)
     vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
-    if radius_std > 0:
-        # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
-        # moves the trace height one to one): the difference of two warm-started refits, at r and
-        # r + 1 std, on every few profiles (a sensitivity, so a subsample suffices).
+    if cylinder_cov is not None:
+        # The cylinder is held at the cross-section's estimate; its uncertainty (centre line and
+        # radius, covariance from the cross-section fit) moves these figures too (the radius
+        # moves the trace height one to one). Sensitivities from warm-started refits on every few
+        # profiles, one per cylinder parameter, then J C J^T is added.
         sub = slice(None, None, max(1, x.shape[0] // 300))
         xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
         start = np.ascontiguousarray(fit["T_stage_laser"])
-        v = []
-        for r_try in (radius, radius + radius_std):
-            f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, centre, float(r_try), free_rot, free_tr, [False] * 4,
-                                            False, params.robust, 6, 50, list(prior))
-            v.append(fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0])))
+        cyl0 = np.array(centre + [radius])
+
+        def refit(cyl):
+            f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, list(map(float, cyl[:4])), float(cyl[4]), free_rot,
+                                            free_tr, [False] * 4, False, params.robust, 6, 50, list(prior))
+            return fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0]))
+
+        base = refit(cyl0)
+        sd = np.sqrt(np.maximum(np.diag(cylinder_cov), 0.0))
+        cols = {k: [] for k in std}
+        for i in range(5):
+            if sd[i] <= 0:
+                for k in std:
+                    cols[k].append(np.zeros_like(np.asarray(base[k], dtype=float)))
+                continue
+            e = np.zeros(5)
+            e[i] = sd[i]
+            v = refit(cyl0 + e)
+            for k in std:
+                cols[k].append((np.asarray(v[k], dtype=float) - np.asarray(base[k], dtype=float)) / sd[i])
         for k in std:
-            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v[1][k]) - np.asarray(v[0][k])) ** 2)
+            J = np.stack(cols[k], axis=-1).reshape(-1, 5)
+            add = np.einsum("ij,jk,ik->i", J, cylinder_cov, J).reshape(np.shape(std[k]))
+            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + np.maximum(add, 0.0))
     held, free = _mount_dofs(free_rot, free_tr, K)
     held.append("the cylinder (centre line and radius are taken from the cross-section calibration)")
     held.append(f"roll about the rotation axis: estimated with a prior of {params.roll_prior_deg} deg about nominal "
@@ -653,6 +671,8 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     fits, stations, paper, jfit, vals, std, held, free = _calibrate_cross_section(xs, float(radius_mm), p)
     K = len(stations)
     alpha_ok = K >= 2
+    # Marginal covariance of the cylinder (c_y, c_z, w_y, w_z, r) from the cross-section fit.
+    cyl_cov = np.asarray(jfit["covariance"])[-5:, -5:]
     T_table_stage = vals["T_table_stage"]
     T_stage_part0 = vals["T_stage_part0"]
     T_tl = vals["T_table_laser"]
@@ -672,7 +692,7 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     }
     for sc in others:
         ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p,
-                                                             float(std["radius_mm"]) if p.fit_radius else 0.0)
+                                                             cyl_cov)
         mounts_out[sc.mount] = {
             "archive": str(sc.path) if sc.path else "", "kind": sc.kind,
             "T_table_laser": ov["T_table_laser"], "T_table_laser_std": os_["T_table_laser"],

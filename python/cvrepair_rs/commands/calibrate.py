@@ -20,6 +20,7 @@ def register(app: typer.Typer) -> None:
         fix_radius: bool = typer.Option(False, "--fix-radius", help="hold the radius at --radius instead of estimating it"),
         require_alpha_rc: bool = typer.Option(False, "--require-alpha-rc", help="fail if alpha_rc is not observable (one station)"),
         figures: bool = typer.Option(True, "--figures/--no-figures", help="write the PNG figures"),
+        tilt_prior_deg: float = typer.Option(0.5, "--tilt-prior-deg", help="tolerance (std) of the cross-section laser's tilt about nominal, deg; 0 = no prior"),
     ) -> None:
         """Calibrate the stage misalignment (alpha_rc, d_rc, eccentricity) and every scanner mount
         from scans of the standard cylinder; writes OUT/calibration.json (CONVENTIONS)."""
@@ -28,7 +29,7 @@ def register(app: typer.Typer) -> None:
             from cvrepair_rs.calibrate import CalibrationParams, calibrate, write_calibration
 
             scans = [read_scan(p) for p in archives]
-            params = CalibrationParams(fit_radius=not fix_radius, require_alpha_rc=require_alpha_rc)
+            params = CalibrationParams(fit_radius=not fix_radius, require_alpha_rc=require_alpha_rc, tilt_prior_deg=tilt_prior_deg)
             cal = calibrate(scans, radius_mm=radius, params=params)
             path = write_calibration(out / "calibration.json", cal)
             console.print(f"wrote {path}", highlight=False)
