@@ -44,12 +44,17 @@ def main() -> None:
     print(f"cross-section: {xs.num_profiles} profiles x {xs.points_per_profile} points ({nv:,} valid); "
           f"longitudinal: {lo.num_profiles} x {lo.points_per_profile} ({int(lo.valid.sum()):,} valid); "
           f"{_native.num_threads()} threads")
-    times = []
+    import os
+
+    times, cpu = [], []
     for _ in range(a.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cal = calibrate([xs, lo])
         times.append(time.perf_counter() - t0)
-    print(f"calibrate(): best {min(times):.2f} s, median {np.median(times):.2f} s over {a.repeat} runs (goal < 2 s)")
+        cpu.append(time.process_time() - c0)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"calibrate(): wall best {min(times):.2f} s, median {np.median(times):.2f} s over {a.repeat} runs; process CPU "
+          f"{min(cpu):.2f} s (machine load average {load:.1f} on {os.cpu_count()} cores; goal < 2 s wall on an idle machine)")
     x = np.ascontiguousarray(xs.x, dtype=np.float64)
     z = np.ascontiguousarray(xs.z, dtype=np.float64)
     t0 = time.perf_counter()

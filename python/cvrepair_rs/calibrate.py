@@ -576,7 +576,7 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
 
         def refit(cyl):
             f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, list(map(float, cyl[:4])), float(cyl[4]), free_rot,
-                                            free_tr, [False] * 4, False, params.robust, 6, 50, list(prior))
+                                            free_tr, [False] * 4, False, params.robust, 3, 50, list(prior))
             return fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0]))
 
         base = refit(cyl0)
