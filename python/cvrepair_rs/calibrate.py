@@ -182,7 +182,7 @@ def profile_fits(scan: Scan, radius_mm: float, params: CalibrationParams) -> dic
     are 0, never NaN. (The paper's constrained ellipses E_s are fitted only where its method
     needs them, near the ends A and B of E_i's major axis.)"""
     x, z, _, _ = _grid(scan)
-    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 15, params.min_points_per_profile)
+    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 8, params.min_points_per_profile)
     return {"centre": circ["params"][:, :2], "radius": circ["params"][:, 2], "std": circ["std"], "rms": circ["rms"],
             "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": circ["ok"], "inliers": circ["inliers"],
             "n_valid": scan.valid.sum(axis=1), "profile_robust": params.profile_robust,
@@ -468,7 +468,7 @@ def _joint(x, z, th, st, poses, centre, radius, free_rot, free_tr, free_centre, 
                                             params.max_iter, 50, list(prior))
         poses = np.ascontiguousarray(coarse["T_stage_laser"])
         args = (list(map(float, coarse["centre"])), float(coarse["radius"])) + args[2:]
-    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 2, 50, list(prior))
+    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 1, 50, list(prior))
 
 
 def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationParams):
