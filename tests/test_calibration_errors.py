@@ -76,3 +76,26 @@ def test_missing_cross_section_and_duplicate_mounts(scans):
         calibrate([lo])
     with pytest.raises(CalibrationError, match="mount"):
         calibrate([xs, dataclasses.replace(lo, scanner={**lo.scanner, "mount": xs.mount})])
+
+
+def test_bad_parameters_and_binding_inputs(scans):
+    from cvrepair_rs import _native
+    from cvrepair_rs.errors import ConfigError
+
+    xs, _ = scans
+    with pytest.raises(ConfigError, match="tilt_prior_deg"):
+        calibrate([xs], params={"tilt_prior_deg": -1})
+    x = np.zeros((4, 10))
+    eye = np.eye(4)[None]
+    free = ([False, True, True], [[False, True, True]], [True, True, False, False], True)
+    with pytest.raises(InputError, match="theta"):
+        _native.fit_cylinder_joint(x, x, np.zeros(3), np.zeros(4, dtype=np.int64), eye, [0.0] * 4, 25.0, *free)
+    with pytest.raises(InputError, match="station"):
+        _native.fit_cylinder_joint(x, x, np.zeros(4), np.array([0, 0, 1, 0]), eye, [0.0] * 4, 25.0, *free)
+    with pytest.raises(InputError, match="T_stage_laser"):
+        _native.fit_cylinder_joint(x, x, np.zeros(4), np.zeros(4, dtype=np.int64), np.eye(3)[None], [0.0] * 4, 25.0, *free)
+    with pytest.raises(CalibrationError, match="valid points"):
+        _native.fit_cylinder_joint(np.full((4, 10), np.nan), x, np.zeros(4), np.zeros(4, dtype=np.int64), eye, [0.0] * 4,
+                                   25.0, *free)
+    bad = _native.fit_ellipses_batch(np.full((2, 8), np.nan), np.full((2, 8), np.nan), 25.0)
+    assert not bad["ok"].any() and np.all(bad["params"] == 0) and len(bad["errors"]) == 2

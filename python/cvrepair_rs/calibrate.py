@@ -646,14 +646,29 @@ def compensation_summary(dev: np.ndarray, profile: np.ndarray, n_profiles: int) 
 
 
 def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.PathLike[str], *, radius_mm: float = 25.0,
-              params: CalibrationParams | None = None) -> dict[str, Any]:
+              params: CalibrationParams | dict[str, Any] | None = None) -> dict[str, Any]:
     """Calibrate the cell from scans of the standard cylinder (radius ``radius_mm``, mm).
 
     ``scans``: archives (paths or :class:`Scan`): exactly one ``cross_section`` scan (one or
     more stations; the eccentric misalignment and the stage axis come from it) and any number
     of scans of other mounts (e.g. ``longitudinal``) of the same cylinder, each of which refines
-    its mount's ``T_table_laser``. Returns the ``calibration.json`` content (CONVENTIONS);
+    its mount's ``T_table_laser``. ``params``: :class:`CalibrationParams` or a dict of its fields
+    (a bad one is a ``ConfigError``). Returns the ``calibration.json`` content (CONVENTIONS);
     raises :class:`CalibrationError` when the data cannot support the calibration."""
+    try:
+        return _calibrate(scans, radius_mm, params)
+    finally:
+        _GRIDS.clear()
+
+
+def _calibrate(scans, radius_mm: float, params: CalibrationParams | dict[str, Any] | None) -> dict[str, Any]:
+    if isinstance(params, dict):
+        try:
+            params = CalibrationParams.model_validate(params)
+        except Exception as exc:
+            from cvrepair_rs.errors import ConfigError
+
+            raise ConfigError(f"calibration parameters: {exc}") from None
     p = params or CalibrationParams()
     if not (isinstance(radius_mm, (int, float)) and math.isfinite(radius_mm) and radius_mm > 0):
         raise InputError(f"calibrate: radius_mm = {radius_mm!r}; expected a positive length in mm")
@@ -764,7 +779,6 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         "methods": {"joint": joint, "paper": paper_out},
         "compensation": comp,
     }
-    _GRIDS.clear()
     return _clean(out)
 
 
