@@ -569,14 +569,14 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         # radius, covariance from the cross-section fit) moves these figures too (the radius
         # moves the trace height one to one). Sensitivities from warm-started refits on every few
         # profiles, one per cylinder parameter, then J C J^T is added.
-        sub = slice(None, None, max(1, x.shape[0] // 300))
+        sub = slice(None, None, max(1, x.shape[0] // 150))
         xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
         start = np.ascontiguousarray(fit["T_stage_laser"])
         cyl0 = np.array(centre + [radius])
 
         def refit(cyl):
             f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, list(map(float, cyl[:4])), float(cyl[4]), free_rot,
-                                            free_tr, [False] * 4, False, params.robust, 3, 50, list(prior))
+                                            free_tr, [False] * 4, False, params.robust, 2, 50, list(prior))
             return fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0]))
 
         base = refit(cyl0)

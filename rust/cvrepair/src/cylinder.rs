@@ -167,9 +167,16 @@ struct StationPrep {
     r2: Vector3<f64>,
     t: Vector3<f64>,
     pivot: Vector3<f64>,
+    /// Unit direction of the centre line and the norm of (1, w_y, w_z) (same for all stations,
+    /// kept here so the per-point code does not recompute them).
+    u: Vector3<f64>,
+    nu: f64,
 }
 
 fn prep(model: &CylinderModel, pivots: &[f64]) -> Vec<StationPrep> {
+    let ut = Vector3::new(1.0, model.centre[2], model.centre[3]);
+    let nu = ut.norm();
+    let u = ut / nu;
     model
         .t_stage_laser
         .iter()
@@ -180,6 +187,8 @@ fn prep(model: &CylinderModel, pivots: &[f64]) -> Vec<StationPrep> {
             r2: Vector3::new(t[(0, 2)], t[(1, 2)], t[(2, 2)]),
             t: Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]),
             pivot: Vector3::new(px, 0.0, 0.0),
+            u,
+            nu,
         })
         .collect()
 }
@@ -199,9 +208,7 @@ fn point_residual_3d(
     let p_s = st.r0 * x + st.r2 * z + st.t;
     let q = Vector3::new(p_s.x, ct * p_s.y + stt * p_s.z, -stt * p_s.y + ct * p_s.z);
     let w = q - Vector3::new(0.0, centre[0], centre[1]);
-    let ut = Vector3::new(1.0, centre[2], centre[3]);
-    let nu = ut.norm();
-    let u = ut / nu;
+    let (u, nu) = (st.u, st.nu);
     let a = w.dot(&u);
     let perp = w - u * a;
     let rho = perp.norm().max(1e-300);
