@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cvrepair_rs import _native
 from cvrepair_rs.archive import Scan, read_scan
 from cvrepair_rs.errors import CalibrationError, InputError
-from cvrepair_rs.frames import Rx, axis_angle, check_transform, inv
+from cvrepair_rs.frames import axis_angle, check_transform, inv
 from cvrepair_rs.io import read_json, write_json
 
 FORMAT = "cvrepair.calibration"
@@ -111,7 +111,7 @@ def _apply_step(poses: np.ndarray, pivots: np.ndarray, centre: np.ndarray, radiu
     return out, centre + step[o:o + 4], radius + step[o + 4]
 
 
-def _propagate(fun, x0: dict[str, Any], cov: np.ndarray, free: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
+def _propagate(fun, cov: np.ndarray, free: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
     """Values of ``fun(step)`` (a dict of floats/arrays) at step 0 and their standard deviations
     by first-order propagation of ``cov`` through central differences on the free parameters."""
     n = cov.shape[0]
@@ -409,8 +409,7 @@ def _cross_section_init(scan: Scan, fits: dict[str, np.ndarray], stations: list[
         coef, *_ = np.linalg.lstsq(np.c_[np.ones(K), sp], ev, rcond=None)
         centre = np.array([coef[0, 0], coef[0, 1], coef[1, 0], coef[1, 1]])
     else:
-        centre = np.array([ev[0, 0], ev[0, 1], 0.0, 0.0]) - np.array([0, 0, 0, 0])
-        centre[:2] = ev[0]
+        centre = np.array([ev[0, 0], ev[0, 1], 0.0, 0.0])
     return poses, centre, radius0
 
 
@@ -501,10 +500,9 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
 
     def fun(step):
         P, c, r = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
-        f = _cross_section_figures(P, c, r, T_L0)
-        return {k: v for k, v in f.items()}
+        return _cross_section_figures(P, c, r, T_L0)
 
-    vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    vals, std = _propagate(fun, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
     if abs(vals["radius_mm"] - radius_mm) > params.radius_tolerance_mm:
         raise CalibrationError(f"{label}: fitted radius {vals['radius_mm']:.3f} mm is far from the nominal {radius_mm} mm")
     held, free = _mount_dofs(free_rot, free_tr, K)
@@ -563,7 +561,7 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         return lambda step: _other_mount_figures(f, T_table_stage, step)
 
     fun = fun_for(fit)
-    vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    vals, std = _propagate(fun, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
     if cylinder_cov is not None:
         # The cylinder is held at the cross-section's estimate; its uncertainty (centre line and
         # radius, covariance from the cross-section fit) moves these figures too (the radius
@@ -753,7 +751,6 @@ def _calibrate(scans, radius_mm: float, params: CalibrationParams | dict[str, An
         "laser_tilt_deg": vals["laser_tilt_deg"], "laser_tilt_deg_std": std["laser_tilt_deg"],
         "residual_rms_mm": jfit["rms"], "n_points": jfit["n_points"],
     }
-    paper_out = {k: v for k, v in paper.items()}
     out: dict[str, Any] = {
         "format": FORMAT, "version": VERSION, "units": "mm",
         "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -776,7 +773,7 @@ def _calibrate(scans, radius_mm: float, params: CalibrationParams | dict[str, An
                                        "eccentricity at the station is reported"]),
         "mounts": mounts_out,
         "stations": station_fits,
-        "methods": {"joint": joint, "paper": paper_out},
+        "methods": {"joint": joint, "paper": paper},
         "compensation": comp,
     }
     return _clean(out)
