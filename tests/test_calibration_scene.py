@@ -138,3 +138,17 @@ def test_reconstruction_with_calibration_json_puts_the_cylinder_on_its_radius(si
         dev0 = np.hypot(nominal.points[:, 1], nominal.points[:, 2]) - 25.0
         assert abs(np.median(dev)) < 0.01 and np.percentile(np.abs(dev), 90) < 0.2, scan.mount
         assert np.percentile(np.abs(dev0), 90) > 0.5
+
+
+def test_encoder_offset_is_absorbed_in_the_centre_line_phase(simulated):
+    """An encoder offset (reading - physical angle) is, for a cylinder, the same as the phase of
+    its centre line: the calibration recovers the centre line at reading 0 (as the simulator
+    folds the offset into T_stage_part0) and holds the unobservable roll about it."""
+    d = simulated("calibration", preset="paper", seed=0, stage__encoder_offset_rad=0.3)
+    xs = read_scan(d / "calib_cross_section.h5", load_truth=True)
+    cal = calibrate([xs])
+    T, Tt = np.array(cal["T_stage_part0"]), xs.truth["T_stage_part0"]
+    np.testing.assert_allclose(T[1:3, 3], Tt[1:3, 3], atol=0.01)        # centre line at x_S = 0
+    np.testing.assert_allclose(T[:3, 0], Tt[:3, 0], atol=2e-4)           # its direction
+    assert abs(cal["alpha_rc_deg"] - xs.truth["alpha_rc_deg"]) < 0.01
+    assert cal["compensation"]["cross-section slide"]["reduction"] > 0.9
