@@ -54,7 +54,8 @@ def test_misalignment_radius_and_axis_within_tolerance(simulated, preset, seed, 
     assert abs(t["angle_deg"] - ang) <= 0.01
     assert abs(t["height_mm"] - height) <= 0.02
     assert abs(t["normal_offset_mm"] - normal) <= 3 * t["normal_offset_mm_std"]
-    assert abs(ml["laser_tilt_deg"] - lo.truth["laser_tilt_deg"]) <= max(3 * ml["laser_tilt_deg_std"], 0.01)
+    # Its tilt out of the laser plane (second order, like the normal offset): see the std test.
+    assert abs(ml["laser_tilt_deg"] - lo.truth["laser_tilt_deg"]) < 0.3
     # The per-mount poses are rigid, one per station, and the held DOFs are reported.
     assert np.array(m["T_table_laser"]).shape == (3, 4, 4) and np.array(ml["T_table_laser"]).shape == (1, 4, 4)
     assert any("along the axis" in h for h in ml["held_dofs"])
@@ -75,6 +76,7 @@ def test_reported_std_is_consistent_with_actual_error_over_seeds(simulated):
         ang, height, _ = _axis_trace_truth(lo)
         z.append((ml["axis_trace"]["angle_deg"] - ang) / ml["axis_trace"]["angle_deg_std"])
         z.append((ml["axis_trace"]["height_mm"] - height) / ml["axis_trace"]["height_mm_std"])
+        z.append((ml["laser_tilt_deg"] - lo.truth["laser_tilt_deg"]) / ml["laser_tilt_deg_std"])
     z = np.array(z)
     assert np.all(np.abs(z) < 4.0), z
     assert 0.3 < np.sqrt(np.mean(z ** 2)) < 2.0, z
@@ -118,3 +120,35 @@ def test_calibration_json_round_trip_and_contents(simulated, tmp_path):
     paper = raw["methods"]["paper"]
     np.testing.assert_allclose(paper["eccentricity_mm"], xs.truth["eccentricity_mm"], atol=0.02)
     assert abs(paper["alpha_rc_deg"] - xs.truth["alpha_rc_deg"]) < 0.02
+
+
+def test_reconstruction_with_calibration_json_puts_the_cylinder_on_its_radius(simulated, tmp_path):
+    """The calibration written to disk, resolved by the reconstruction's own pose lookup
+    (``reconstruct.poses_for``), reconstructs the longitudinal scan onto the nominal radius."""
+    from cvrepair_rs.reconstruct import poses_for, reconstruct
+
+    cal, xs, lo = _run(simulated, "paper", 0, {})
+    loaded = load_calibration(write_calibration(tmp_path / "calibration.json", cal))
+    for scan in (lo, xs):
+        poses = poses_for(scan, loaded)
+        cloud = reconstruct(scan, frame="part", T_table_laser=poses.T_table_laser, T_table_stage=poses.T_table_stage,
+                            T_stage_part0=poses.T_stage_part0)
+        dev = np.hypot(cloud.points[:, 1], cloud.points[:, 2]) - 25.0
+        nominal = reconstruct(scan, frame="part")
+        dev0 = np.hypot(nominal.points[:, 1], nominal.points[:, 2]) - 25.0
+        assert abs(np.median(dev)) < 0.01 and np.percentile(np.abs(dev), 90) < 0.2, scan.mount
+        assert np.percentile(np.abs(dev0), 90) > 0.5
+
+
+def test_encoder_offset_is_absorbed_in_the_centre_line_phase(simulated):
+    """An encoder offset (reading - physical angle) is, for a cylinder, the same as the phase of
+    its centre line: the calibration recovers the centre line at reading 0 (as the simulator
+    folds the offset into T_stage_part0) and holds the unobservable roll about it."""
+    d = simulated("calibration", preset="paper", seed=0, stage__encoder_offset_rad=0.3)
+    xs = read_scan(d / "calib_cross_section.h5", load_truth=True)
+    cal = calibrate([xs])
+    T, Tt = np.array(cal["T_stage_part0"]), xs.truth["T_stage_part0"]
+    np.testing.assert_allclose(T[1:3, 3], Tt[1:3, 3], atol=0.01)        # centre line at x_S = 0
+    np.testing.assert_allclose(T[:3, 0], Tt[:3, 0], atol=2e-4)           # its direction
+    assert abs(cal["alpha_rc_deg"] - xs.truth["alpha_rc_deg"]) < 0.01
+    assert cal["compensation"]["cross-section slide"]["reduction"] > 0.9

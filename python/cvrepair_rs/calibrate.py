@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cvrepair_rs import _native
 from cvrepair_rs.archive import Scan, read_scan
 from cvrepair_rs.errors import CalibrationError, InputError
-from cvrepair_rs.frames import Rx, axis_angle, check_transform, inv
+from cvrepair_rs.frames import axis_angle, check_transform, inv
 from cvrepair_rs.io import read_json, write_json
 
 FORMAT = "cvrepair.calibration"
@@ -55,7 +55,7 @@ class CalibrationParams(BaseModel):
     min_revolution: float = Field(0.25, gt=0, le=1, description="fewest revolutions per station (0.25 = a quarter turn)")
     max_residual_mm: float = Field(0.5, gt=0, description="robust residual scale above which the surface is 'not a cylinder', mm")
     max_iter: int = Field(30, ge=1, le=500, description="joint Levenberg-Marquardt iterations")
-    tilt_prior_deg: float = Field(1.0, ge=0, description=(
+    tilt_prior_deg: float = Field(0.5, ge=0, description=(
         "prior std of the cross-section laser's tilt about its nominal pose (the mount's tolerance), deg; 0 = none. "
         "A cross-section sees the tilt only to second order, where it trades off against the radius"))
     roll_prior_deg: float = Field(0.5, gt=0, description=(
@@ -111,7 +111,7 @@ def _apply_step(poses: np.ndarray, pivots: np.ndarray, centre: np.ndarray, radiu
     return out, centre + step[o:o + 4], radius + step[o + 4]
 
 
-def _propagate(fun, x0: dict[str, Any], cov: np.ndarray, free: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
+def _propagate(fun, cov: np.ndarray, free: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
     """Values of ``fun(step)`` (a dict of floats/arrays) at step 0 and their standard deviations
     by first-order propagation of ``cov`` through central differences on the free parameters."""
     n = cov.shape[0]
@@ -181,9 +181,8 @@ def profile_fits(scan: Scan, radius_mm: float, params: CalibrationParams) -> dic
     Profiles with too few valid points or a failed fit are marked ``ok = False``; their numbers
     are 0, never NaN. (The paper's constrained ellipses E_s are fitted only where its method
     needs them, near the ends A and B of E_i's major axis.)"""
-    x = np.ascontiguousarray(scan.x, dtype=np.float64)
-    z = np.ascontiguousarray(scan.z, dtype=np.float64)
-    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 30, params.min_points_per_profile)
+    x, z, _, _ = _grid(scan)
+    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 8, params.min_points_per_profile)
     return {"centre": circ["params"][:, :2], "radius": circ["params"][:, 2], "std": circ["std"], "rms": circ["rms"],
             "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": circ["ok"], "inliers": circ["inliers"],
             "n_valid": scan.valid.sum(axis=1), "profile_robust": params.profile_robust,
@@ -194,9 +193,10 @@ def _semi_major_near(scan: Scan, fits: dict[str, Any], rows: np.ndarray, i: int,
     """Median semi-major axis of the constrained ellipses E_s (semi-minor = radius) of the
     profiles within +-win of station row i."""
     j = rows[np.arange(i - win, i + win + 1) % rows.size]
-    x = np.ascontiguousarray(scan.x[j], dtype=np.float64)
-    z = np.ascontiguousarray(scan.z[j], dtype=np.float64)
-    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 30, fits["min_points"])
+    step = max(1, scan.points_per_profile // 256)  # ~256 points per profile are plenty for a semi-axis
+    x = np.ascontiguousarray(scan.x[j, ::step], dtype=np.float64)
+    z = np.ascontiguousarray(scan.z[j, ::step], dtype=np.float64)
+    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 15, fits["min_points"])
     a = e["params"][e["ok"], 2]
     return float(np.median(a)) if a.size else float(radius_mm)
 
@@ -375,9 +375,18 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
 
 # --------------------------------------------------------------------------- joint estimator
 
+_GRIDS: dict[int, tuple] = {}
+
+
 def _grid(scan: Scan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    return (np.ascontiguousarray(scan.x, dtype=np.float64), np.ascontiguousarray(scan.z, dtype=np.float64),
-            np.ascontiguousarray(scan.theta, dtype=np.float64), np.ascontiguousarray(scan.station, dtype=np.int64))
+    """float64 C-contiguous (x, z, theta, station) of a scan, converted once per calibrate call."""
+    key = id(scan)
+    hit = _GRIDS.get(key)
+    if hit is None or hit[0] is not scan:
+        hit = (scan, np.ascontiguousarray(scan.x, dtype=np.float64), np.ascontiguousarray(scan.z, dtype=np.float64),
+               np.ascontiguousarray(scan.theta, dtype=np.float64), np.ascontiguousarray(scan.station, dtype=np.int64))
+        _GRIDS[key] = hit
+    return hit[1:]
 
 
 def _cross_section_init(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndarray], radius0: float):
@@ -400,8 +409,7 @@ def _cross_section_init(scan: Scan, fits: dict[str, np.ndarray], stations: list[
         coef, *_ = np.linalg.lstsq(np.c_[np.ones(K), sp], ev, rcond=None)
         centre = np.array([coef[0, 0], coef[0, 1], coef[1, 0], coef[1, 1]])
     else:
-        centre = np.array([ev[0, 0], ev[0, 1], 0.0, 0.0]) - np.array([0, 0, 0, 0])
-        centre[:2] = ev[0]
+        centre = np.array([ev[0, 0], ev[0, 1], 0.0, 0.0])
     return poses, centre, radius0
 
 
@@ -459,7 +467,7 @@ def _joint(x, z, th, st, poses, centre, radius, free_rot, free_tr, free_centre, 
                                             params.max_iter, 50, list(prior))
         poses = np.ascontiguousarray(coarse["T_stage_laser"])
         args = (list(map(float, coarse["centre"])), float(coarse["radius"])) + args[2:]
-    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 6, 50, list(prior))
+    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 1, 50, list(prior))
 
 
 def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationParams):
@@ -492,10 +500,9 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
 
     def fun(step):
         P, c, r = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
-        f = _cross_section_figures(P, c, r, T_L0)
-        return {k: v for k, v in f.items()}
+        return _cross_section_figures(P, c, r, T_L0)
 
-    vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    vals, std = _propagate(fun, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
     if abs(vals["radius_mm"] - radius_mm) > params.radius_tolerance_mm:
         raise CalibrationError(f"{label}: fitted radius {vals['radius_mm']:.3f} mm is far from the nominal {radius_mm} mm")
     held, free = _mount_dofs(free_rot, free_tr, K)
@@ -521,7 +528,7 @@ def _other_mount_figures(fit: dict[str, Any], T_table_stage: np.ndarray, step: n
 
 
 def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float,
-                           params: CalibrationParams, radius_std: float = 0.0):
+                           params: CalibrationParams, cylinder_cov: np.ndarray | None = None):
     """Refine ``T_table_laser`` of a mount from its scan of the same cylinder (known from the
     cross-section): every pose DOF except the translation along the axis."""
     label = _scan_label(scan)
@@ -554,16 +561,39 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         return lambda step: _other_mount_figures(f, T_table_stage, step)
 
     fun = fun_for(fit)
-    vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
-    if radius_std > 0:
-        # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
-        # moves the trace height one to one) by refitting at radius + 1 std.
-        fit2 = _native.fit_cylinder_joint(x, z, th, st, np.ascontiguousarray(fit["T_stage_laser"]), centre,
-                                          float(radius + radius_std), free_rot, free_tr, [False] * 4, False, params.robust,
-                                          4, 50, list(prior))
-        v2 = fun_for(fit2)(np.zeros(np.asarray(fit2["covariance"]).shape[0]))
+    vals, std = _propagate(fun, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    if cylinder_cov is not None:
+        # The cylinder is held at the cross-section's estimate; its uncertainty (centre line and
+        # radius, covariance from the cross-section fit) moves these figures too (the radius
+        # moves the trace height one to one). Sensitivities from warm-started refits on every few
+        # profiles, one per cylinder parameter, then J C J^T is added.
+        sub = slice(None, None, max(1, x.shape[0] // 150))
+        xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
+        start = np.ascontiguousarray(fit["T_stage_laser"])
+        cyl0 = np.array(centre + [radius])
+
+        def refit(cyl):
+            f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, list(map(float, cyl[:4])), float(cyl[4]), free_rot,
+                                            free_tr, [False] * 4, False, params.robust, 2, 50, list(prior))
+            return fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0]))
+
+        base = refit(cyl0)
+        sd = np.sqrt(np.maximum(np.diag(cylinder_cov), 0.0))
+        cols = {k: [] for k in std}
+        for i in range(5):
+            if sd[i] <= 0:
+                for k in std:
+                    cols[k].append(np.zeros_like(np.asarray(base[k], dtype=float)))
+                continue
+            e = np.zeros(5)
+            e[i] = sd[i]
+            v = refit(cyl0 + e)
+            for k in std:
+                cols[k].append((np.asarray(v[k], dtype=float) - np.asarray(base[k], dtype=float)) / sd[i])
         for k in std:
-            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v2[k]) - np.asarray(vals[k])) ** 2)
+            J = np.stack(cols[k], axis=-1).reshape(-1, 5)
+            add = np.einsum("ij,jk,ik->i", J, cylinder_cov, J).reshape(np.shape(std[k]))
+            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + np.maximum(add, 0.0))
     held, free = _mount_dofs(free_rot, free_tr, K)
     held.append("the cylinder (centre line and radius are taken from the cross-section calibration)")
     held.append(f"roll about the rotation axis: estimated with a prior of {params.roll_prior_deg} deg about nominal "
@@ -572,6 +602,17 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
 
 
 # ----------------------------------------------------------------------------------- public
+
+def _profile_subset(scan: Scan, stride: int) -> Scan:
+    """Every ``stride``-th profile of ``scan`` (same poses and metadata)."""
+    if stride <= 1:
+        return scan
+    import dataclasses
+
+    sl = slice(None, None, stride)
+    return dataclasses.replace(scan, x=scan.x[sl], z=scan.z[sl], t=scan.t[sl], theta=scan.theta[sl],
+                               station=scan.station[sl], intensity=None if scan.intensity is None else scan.intensity[sl])
+
 
 def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.ndarray, T_stage_part0: np.ndarray,
                      radius_mm: float) -> dict[str, np.ndarray]:
@@ -590,26 +631,42 @@ def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.nd
 def compensation_summary(dev: np.ndarray, profile: np.ndarray, n_profiles: int) -> dict[str, float]:
     """Systematic radial deviation: the RMS over profiles of each profile's median deviation
     (the scanner noise averages out; what remains is mis-calibration), plus the point RMS."""
-    med = np.zeros(n_profiles)
-    cnt = np.bincount(profile, minlength=n_profiles)
-    order = np.argsort(profile, kind="stable")
-    splits = np.split(dev[order], np.cumsum(cnt)[:-1])
-    used = [i for i, s in enumerate(splits) if s.size]
-    med = np.array([np.median(splits[i]) for i in used])
+    # Per-profile medians from one lexicographic sort (profile, deviation).
+    order = np.lexsort((dev, profile))
+    p_sorted, d_sorted = profile[order], dev[order]
+    starts = np.flatnonzero(np.r_[True, p_sorted[1:] != p_sorted[:-1]])
+    ends = np.r_[starts[1:], p_sorted.size]
+    lo, hi = (starts + ends - 1) // 2, (starts + ends) // 2
+    med = 0.5 * (d_sorted[lo] + d_sorted[hi])
     inl = np.abs(dev - np.median(dev)) < 5 * 1.4826 * np.median(np.abs(dev - np.median(dev))) + 1e-9
     return {"systematic_rms_mm": float(np.sqrt(np.mean(med ** 2))), "max_abs_profile_median_mm": float(np.abs(med).max()),
             "point_rms_mm": float(np.sqrt(np.mean(dev[inl] ** 2)))}
 
 
 def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.PathLike[str], *, radius_mm: float = 25.0,
-              params: CalibrationParams | None = None) -> dict[str, Any]:
+              params: CalibrationParams | dict[str, Any] | None = None) -> dict[str, Any]:
     """Calibrate the cell from scans of the standard cylinder (radius ``radius_mm``, mm).
 
     ``scans``: archives (paths or :class:`Scan`): exactly one ``cross_section`` scan (one or
     more stations; the eccentric misalignment and the stage axis come from it) and any number
     of scans of other mounts (e.g. ``longitudinal``) of the same cylinder, each of which refines
-    its mount's ``T_table_laser``. Returns the ``calibration.json`` content (CONVENTIONS);
+    its mount's ``T_table_laser``. ``params``: :class:`CalibrationParams` or a dict of its fields
+    (a bad one is a ``ConfigError``). Returns the ``calibration.json`` content (CONVENTIONS);
     raises :class:`CalibrationError` when the data cannot support the calibration."""
+    try:
+        return _calibrate(scans, radius_mm, params)
+    finally:
+        _GRIDS.clear()
+
+
+def _calibrate(scans, radius_mm: float, params: CalibrationParams | dict[str, Any] | None) -> dict[str, Any]:
+    if isinstance(params, dict):
+        try:
+            params = CalibrationParams.model_validate(params)
+        except Exception as exc:
+            from cvrepair_rs.errors import ConfigError
+
+            raise ConfigError(f"calibration parameters: {exc}") from None
     p = params or CalibrationParams()
     if not (isinstance(radius_mm, (int, float)) and math.isfinite(radius_mm) and radius_mm > 0):
         raise InputError(f"calibrate: radius_mm = {radius_mm!r}; expected a positive length in mm")
@@ -627,6 +684,8 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     fits, stations, paper, jfit, vals, std, held, free = _calibrate_cross_section(xs, float(radius_mm), p)
     K = len(stations)
     alpha_ok = K >= 2
+    # Marginal covariance of the cylinder (c_y, c_z, w_y, w_z, r) from the cross-section fit.
+    cyl_cov = np.asarray(jfit["covariance"])[-5:, -5:]
     T_table_stage = vals["T_table_stage"]
     T_stage_part0 = vals["T_stage_part0"]
     T_tl = vals["T_table_laser"]
@@ -646,7 +705,7 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     }
     for sc in others:
         ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p,
-                                                             float(std["radius_mm"]) if p.fit_radius else 0.0)
+                                                             cyl_cov)
         mounts_out[sc.mount] = {
             "archive": str(sc.path) if sc.path else "", "kind": sc.kind,
             "T_table_laser": ov["T_table_laser"], "T_table_laser_std": os_["T_table_laser"],
@@ -666,10 +725,12 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     # Compensation on every scan: nominal chain vs calibrated chain.
     comp = {}
     for sc in items:
-        before = radial_deviation(sc, sc.T_table_laser_nominal, np.eye(4), sc.T_stage_part0_nominal, float(radius_mm))
-        after = radial_deviation(sc, mounts_out[sc.mount]["T_table_laser"], T_table_stage, T_stage_part0, float(radius_mm))
-        b = compensation_summary(before["deviation"], before["profile"], sc.num_profiles)
-        a = compensation_summary(after["deviation"], after["profile"], sc.num_profiles)
+        # A summary statistic: at most ~600 evenly spaced profiles are enough.
+        sub = _profile_subset(sc, max(1, sc.num_profiles // 600))
+        before = radial_deviation(sub, sub.T_table_laser_nominal, np.eye(4), sub.T_stage_part0_nominal, float(radius_mm))
+        after = radial_deviation(sub, mounts_out[sc.mount]["T_table_laser"], T_table_stage, T_stage_part0, float(radius_mm))
+        b = compensation_summary(before["deviation"], before["profile"], sub.num_profiles)
+        a = compensation_summary(after["deviation"], after["profile"], sub.num_profiles)
         comp[sc.mount] = {"before": b, "after": a,
                           "reduction": 1.0 - a["systematic_rms_mm"] / b["systematic_rms_mm"] if b["systematic_rms_mm"] > 0 else 0.0}
     station_fits = []
@@ -690,7 +751,6 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         "laser_tilt_deg": vals["laser_tilt_deg"], "laser_tilt_deg_std": std["laser_tilt_deg"],
         "residual_rms_mm": jfit["rms"], "n_points": jfit["n_points"],
     }
-    paper_out = {k: v for k, v in paper.items()}
     out: dict[str, Any] = {
         "format": FORMAT, "version": VERSION, "units": "mm",
         "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -713,7 +773,7 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
                                        "eccentricity at the station is reported"]),
         "mounts": mounts_out,
         "stations": station_fits,
-        "methods": {"joint": joint, "paper": paper_out},
+        "methods": {"joint": joint, "paper": paper},
         "compensation": comp,
     }
     return _clean(out)
