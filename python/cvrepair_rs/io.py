@@ -18,6 +18,15 @@ import numpy as np
 from cvrepair_rs.errors import ArchiveError, InputError
 
 
+def _umask_mode() -> int:
+    """Permission bits an ordinary ``open(path, "w")`` would give (0666 less the umask).
+
+    ``mkstemp`` creates 0600 files; results are meant to be shared like any other file."""
+    current = os.umask(0)
+    os.umask(current)
+    return 0o666 & ~current
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path``; on success fsync and rename it over ``path``.
@@ -32,6 +41,7 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -51,6 +61,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield Path(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -20,7 +20,12 @@ fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     arr: &'a numpy::PyReadonlyArray<'_, T, D>,
     what: &str,
 ) -> PyResult<&'a [T]> {
-    arr.as_slice().map_err(|_| InputError::new_err(format!("{what}: expected a C-contiguous array")))
+    // `as_slice` also accepts Fortran-ordered arrays, whose memory is not row-major; refuse them
+    // rather than read the data transposed.
+    let c_order = if arr.is_c_contiguous() { arr.as_slice().ok() } else { None };
+    c_order.ok_or_else(|| {
+        InputError::new_err(format!("{what}: expected a C-contiguous array (np.ascontiguousarray)"))
+    })
 }
 
 fn options(robust: &str, max_iter: usize, min_points: usize) -> PyResult<FitOptions> {
