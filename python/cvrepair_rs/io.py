@@ -21,7 +21,15 @@ from cvrepair_rs.errors import ArchiveError, InputError
 def _umask_mode() -> int:
     """Permission bits an ordinary ``open(path, "w")`` would give (0666 less the umask).
 
-    ``mkstemp`` creates 0600 files; results are meant to be shared like any other file."""
+    ``mkstemp`` creates 0600 files; results are meant to be shared like any other file. The umask
+    is read from /proc where possible because setting it to query it races with other threads."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except OSError:
+        pass
     current = os.umask(0)
     os.umask(current)
     return 0o666 & ~current
