@@ -1,7 +1,50 @@
-"""`cvrepair handeye` (under construction)."""
+"""`cvrepair handeye ARCHIVE --markers markers.csv --calibration calibration.json --out DIR`."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from cvrepair_rs.commands._common import console, user_errors
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's command(s) to the CLI app."""
+    """Add the ``handeye`` command to the CLI app."""
+
+    @app.command("handeye")
+    def handeye_cmd(
+        archive: Path = typer.Argument(..., help="scan archive (.h5) of the marker part"),
+        markers: Path = typer.Option(..., "--markers", help="markers.csv: marker_id,x_mm,y_mm,z_mm,theta_rad (robot frame)"),
+        calibration: Path = typer.Option(..., "--calibration", help="calibration.json (T_table_stage, the scan mount's T_table_laser)"),
+        out: Path = typer.Option(..., "--out", help="output folder for handeye.json"),
+        drill_diameter_mm: float | None = typer.Option(None, "--drill-diameter-mm", help="diameter of the drill that made the holes"),
+        hole_walls: str = typer.Option("parallel", "--hole-walls", help="parallel (drilled) | radial (height-field holes)"),
+    ) -> None:
+        """Eye-to-hand calibration: detect the marker holes, match them to the CSV, solve
+        T_robot_table robustly and write handeye.json (residuals, RMS, max, leave-one-out)."""
+        with user_errors():
+            from cvrepair_rs.archive import read_scan
+            from cvrepair_rs.errors import ConfigError
+            from cvrepair_rs.handeye import HandEyeParams, handeye
+            from cvrepair_rs.io import read_json, write_json
+
+            try:
+                params = HandEyeParams(hole_diameter_mm=drill_diameter_mm, hole_walls=hole_walls)
+            except Exception as exc:
+                raise ConfigError(f"handeye options: {exc}") from None
+            scan = read_scan(archive)
+            result = handeye(scan, markers, read_json(calibration, "calibration"), params=params)
+            result["archive"] = str(archive)
+            result["markers_csv"] = str(markers)
+            out.mkdir(parents=True, exist_ok=True)
+            write_json(out / "handeye.json", result)
+            console.print(f"T_robot_table from {result['n_markers_used']} markers: RMS {result['rms_residual_mm']:.3f} mm, "
+                          f"max {result['max_residual_mm']:.3f} mm, leave-one-out RMS {result['loo_rms_mm']:.3f} mm", highlight=False)
+            for m in result["markers"]:
+                if not m["used"]:
+                    console.print(f"marker {m['marker_id']}: {m['status']}", highlight=False)
+            for h in result["holes"]:
+                if h["status"] != "ok":
+                    console.print(f"hole at x = {h['axial_mm']:.1f} mm rejected: {h['reason']}", highlight=False)
+            console.print(f"wrote {out / 'handeye.json'}", highlight=False)

@@ -1,7 +1,54 @@
-"""`cvrepair plan` (under construction)."""
+"""`cvrepair plan --defects defects.json --handeye handeye.json --cad part.stl --out DIR`."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from cvrepair_rs.commands._common import console, user_errors
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's command(s) to the CLI app."""
+    """Add the ``plan`` command to the CLI app."""
+
+    @app.command("plan")
+    def plan_cmd(
+        defects: Path = typer.Option(..., "--defects", help="defects.json (part frame); defect_points.ply beside it"),
+        handeye: Path = typer.Option(..., "--handeye", help="handeye.json (T_robot_table)"),
+        cad: Path = typer.Option(..., "--cad", help="nominal CAD mesh (STL/OBJ/PLY) in the part frame"),
+        out: Path = typer.Option(..., "--out", help="output folder: toolpath.json, toolpath.ngc, toolpath_tcp.csv, toolpath.png"),
+        calibration: Path | None = typer.Option(None, "--calibration", help="calibration.json (T_table_stage; identity if absent)"),
+        points: Path | None = typer.Option(None, "--points", help="defect points (PLY/XYZ, part frame) instead of defect_points.ply"),
+        fixture: list[Path] = typer.Option([], "--fixture", help="extra obstacle mesh in the table frame (repeatable)"),
+        cutter: str = typer.Option("flat", "--cutter", help="flat | ball"),
+        cutter_radius_mm: float = typer.Option(6.35, "--cutter-radius-mm"),
+        layer_depth_mm: float = typer.Option(5.0, "--layer-depth-mm", help="a_p per roughing layer"),
+        no_figure: bool = typer.Option(False, "--no-figure", help="skip toolpath.png"),
+    ) -> None:
+        """Plan the layered repair path of the excess defects, check gouge, coverage and
+        collisions, schedule the feed and write the exports."""
+        with user_errors():
+            from cvrepair_rs.errors import ConfigError
+            from cvrepair_rs.io import load_mesh, read_json, read_points
+            from cvrepair_rs.plan import PlanParams, load_defect_points, plan
+
+            try:
+                params = PlanParams(cutter_kind=cutter, cutter_radius_mm=cutter_radius_mm, layer_depth_mm=layer_depth_mm,
+                                    stepover_mm=min(6.35, 2 * cutter_radius_mm))
+            except Exception as exc:
+                raise ConfigError(f"plan options: {exc}") from None
+            d = read_json(defects, "defects")
+            he = read_json(handeye, "handeye")
+            cal = read_json(calibration, "calibration") if calibration is not None else None
+            pts = read_points(points)["points"] if points is not None else load_defect_points(defects)
+            mesh = load_mesh(cad)
+            obstacles = [{"name": f"fixture {f.name}", "frame": "table", "mesh": load_mesh(f)} for f in fixture]
+            tp = plan(d, he, mesh, params=params, obstacles=obstacles, defect_points=pts, calibration=cal)
+            files = tp.write(out, figure=not no_figure)
+            ck = tp.checks
+            console.print(f"{len(tp.passes)} passes in {len(set(q['layer'] for q in tp.passes))} layers, cycle time "
+                          f"{tp.cycle_time_s:.1f} s; gouge {ck['gouge']['max_gouge_mm']:.4f} mm, material left "
+                          f"{ck['coverage']['max_remaining_mm']:.3f} mm, collision-free over {ck['collision']['moves']} moves", highlight=False)
+            for f in files.values():
+                console.print(f"wrote {f}", highlight=False)
