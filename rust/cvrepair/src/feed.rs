@@ -371,6 +371,9 @@ pub fn schedule(path: &PathSamples, limits: &FeedLimits) -> Result<FeedSchedule>
         tol_gap_rel: 1e-8,
         tol_feas: 1e-8,
         presolve_enable: false,
+        // Iterative refinement roughly doubles the cost of each KKT solve and buys nothing
+        // here: the returned schedule is verified against every limit below.
+        iterative_refinement_enable: false,
         ..DefaultSettings::default()
     };
     let mut solver = DefaultSolver::new(&p_mat, &q, &a_mat, &rhs, &cones, settings)
