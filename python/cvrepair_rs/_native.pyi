@@ -98,4 +98,38 @@ def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.floa
 
 # --- planning: tool path, collision, feed (owner: planning) ---
 
+def feed_schedule(points: npt.NDArray[np.float64], v_max: list[float], a_max: list[float], feed_max: float, *,
+                  n_grid: int = 1000, v_start: float = 0.0, v_end: float = 0.0) -> dict:
+    """Time-optimal feed along a polyline (mm, robot frame): per-axis v_max (mm/s), a_max
+    (mm/s^2), path-speed feed_max (mm/s). Returns s_mm, speed_mm_s, accel_mm_s2, time_s,
+    total_time_s, iterations, status. PlanningError when infeasible."""
+def feed_schedule_samples(s: npt.NDArray[np.float64], dq: npt.NDArray[np.float64], ddq: npt.NDArray[np.float64],
+                          v_max: list[float], a_max: list[float], feed_max: float, *, v_start: float = 0.0,
+                          v_end: float = 0.0) -> dict: ...
+def constant_feed_time(points: npt.NDArray[np.float64], v_max: list[float], a_max: list[float], feed_max: float, *,
+                       n_grid: int = 1000) -> float: ...
+def sample_path(points: npt.NDArray[np.float64], n_grid: int = 1000) -> dict: ...
+def nominal_radius_grid(mesh: Mesh, grid: tuple[float, float, int, float, float, int], r_max: float) -> npt.NDArray[np.float64]:
+    """Nominal radius (mm) of a turned CAD (part frame) on grid (phi0, dphi, n_phi, x0, dx, n_x)."""
+
+class ToolPathCore:
+    """A generated repair path (part frame) with its height field, for collision checks."""
+    def passes(self) -> list[dict]: ...
+    def links(self) -> list[dict]: ...
+    def report(self) -> dict: ...
+    def cutter(self) -> tuple[str, float, float]: ...
+
+def generate_toolpath(grid: tuple[float, float, int, float, float, int], nominal_radius_mm: npt.NDArray[np.float64],
+                      excess_mm: npt.NDArray[np.float64], *, cutter_kind: str = "flat", cutter_radius_mm: float = 6.35,
+                      flute_length_mm: float = 20.0, layer_depth_mm: float = 5.0, stepover_mm: float = 6.35,
+                      finishing_allowance_mm: float = 0.5, coverage_tol_mm: float = 0.05, lead_radius_mm: float = 3.0,
+                      clearance_mm: float = 5.0, x_tip_range_mm: tuple[float, float] = ..., work_azimuth_rad: float = ...,
+                      T_stage_part0: npt.NDArray[np.float64] | None = None,
+                      robot_base_stage_mm: list[float] | None = None) -> ToolPathCore: ...
+def check_collisions(path: ToolPathCore, cad: Mesh | None, obstacles: list[dict], T_table_stage: npt.NDArray[np.float64],
+                     T_stage_part0: npt.NDArray[np.float64], tool: tuple[float, float, float, float], *,
+                     gouge_tol_mm: float = 0.01, sampling_step_mm: float = 0.5, cutter_part_gap_mm: float = 0.5) -> dict:
+    """parry3d checks of every move; obstacles: dicts with name, frame (part|stage|table), pose
+    (4x4) and box_half_extents_mm | cylinder (half height, radius) | vertices + faces."""
+
 # --- milling: dexel material removal (owner: milling) ---
