@@ -6,9 +6,9 @@ point is at ``p_T = T_table_stage @ Rx(theta) @ T_stage_part0 @ p_P`` in the tab
 (mm/s inside the scheduler), times s.
 
 Defect input (the seam with ``identify``): ``defects.json`` (per CONVENTIONS: per defect ``kind``,
-``bbox_min_mm``/``bbox_max_mm`` in P, plus ``registration.T_stage_part0``) and the defect point
-cloud ``defect_points.ply`` that identify writes beside it (part frame, optional scalar
-``deviation``). :func:`height_field_from_points` turns the points of each excess defect into the
+``bbox_min_mm``/``bbox_max_mm`` in P, plus ``registration.T_stage_part0``) and each defect's point
+cloud, the PLY its ``point_cloud`` key names beside defects.json (part frame; identify writes
+``defect_NN.ply``), or ``defect_points.ply`` there. :func:`height_field_from_points` turns the points of each excess defect into the
 height field ``h(phi, x)`` over the nominal CAD radius (cell means, normalised-convolution hole
 filling), which :func:`plan_height_field` plans. The repair loop calls
 :func:`plan_height_field` directly with its remaining-excess field.
@@ -598,14 +598,29 @@ def _links(core: Any, frames: CellFrames, p: PlanParams) -> tuple[list[dict[str,
     return out, total
 
 
-def load_defect_points(defects_path: str | os.PathLike[str]) -> np.ndarray:
-    """Read ``defect_points.ply`` beside ``defects.json`` (part frame, mm)."""
-    from cvrepair_rs.io import read_ply
+def load_defect_points(defects_path: str | os.PathLike[str], defects_json: dict[str, Any] | None = None) -> np.ndarray:
+    """Part-frame points (mm) of the excess defects of ``defects.json`` at ``defects_path``.
 
-    ply = Path(defects_path).parent / DEFECT_POINTS_FILE
+    identify writes each defect's points as the PLY its ``point_cloud`` key names, beside
+    defects.json; those of every "excess" defect are concatenated. Without such keys,
+    ``defect_points.ply`` beside defects.json is read."""
+    from cvrepair_rs.io import read_json, read_ply
+
+    here = Path(defects_path).parent
+    doc = defects_json if defects_json is not None else read_json(defects_path, "defects")
+    clouds = []
+    for d in doc.get("defects", []):
+        if d.get("kind") == "excess" and d.get("point_cloud"):
+            f = here / str(d["point_cloud"])
+            if not f.exists():
+                raise InputError(f"{f}: point cloud of defect {d.get('id', '?')} named in {defects_path} not found")
+            clouds.append(read_ply(f)["points"])
+    if clouds:
+        return np.concatenate(clouds)
+    ply = here / DEFECT_POINTS_FILE
     if not ply.exists():
-        raise InputError(f"{ply}: defect point cloud not found; identify writes it beside defects.json "
-                         f"(or pass the part-frame points with --points)")
+        raise InputError(f"{ply}: defect point cloud not found (no \"point_cloud\" keys in {defects_path} either); "
+                         f"identify writes them beside defects.json, or pass the part-frame points with --points")
     return read_ply(ply)["points"]
 
 
