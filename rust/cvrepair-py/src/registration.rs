@@ -68,45 +68,6 @@ impl PyCloudTarget {
     }
 }
 
-fn parse_params(
-    method: &str,
-    kernel: &str,
-    kernel_scale: Option<f64>,
-    trim_fraction: f64,
-    voxel_sizes: Vec<f64>,
-    max_correspondence_distances: Vec<f64>,
-    max_iterations: usize,
-    translation_tolerance: Option<f64>,
-    rotation_tolerance: f64,
-    relative_cost_tolerance: f64,
-    degeneracy_ratio: f64,
-    hold_weak_directions: bool,
-    min_fitness: f64,
-) -> PyResult<IcpParams> {
-    let method = Method::parse(method).ok_or_else(|| {
-        InputError::new_err(format!("method = {method:?}; expected 'point_to_plane' or 'point_to_point'"))
-    })?;
-    let kernel = Kernel::parse(kernel).ok_or_else(|| {
-        InputError::new_err(format!("kernel = {kernel:?}; expected 'none', 'huber', 'tukey' or 'cauchy'"))
-    })?;
-    Ok(IcpParams {
-        method,
-        kernel,
-        kernel_scale,
-        trim_fraction,
-        voxel_sizes,
-        max_correspondence_distances,
-        max_iterations,
-        translation_tolerance,
-        rotation_tolerance,
-        relative_cost_tolerance,
-        degeneracy_ratio,
-        hold_weak_directions,
-        min_fitness,
-        ..IcpParams::default()
-    })
-}
-
 /// Robust coarse-to-fine ICP of `source` (N, 3) onto `target` (an `IcpCloudTarget` or a `Mesh`)
 /// from `init` = T_target_source (identity when None). Returns a dict: `T_target_source` (4, 4),
 /// `rmse`, `fitness`, `iterations`, `iterations_per_level`, `converged`, `stop_reason`,
@@ -145,13 +106,27 @@ fn icp<'py>(
         Some(a) => transform(a, "init (T_target_source)")?,
         None => Matrix4::identity(),
     };
-    let mut params = parse_params(
-        method, kernel, kernel_scale, trim_fraction, voxel_sizes, max_correspondence_distances, max_iterations,
-        translation_tolerance, rotation_tolerance, relative_cost_tolerance, degeneracy_ratio, hold_weak_directions,
+    let params = IcpParams {
+        method: Method::parse(method).ok_or_else(|| {
+            InputError::new_err(format!("method = {method:?}; expected 'point_to_plane' or 'point_to_point'"))
+        })?,
+        kernel: Kernel::parse(kernel).ok_or_else(|| {
+            InputError::new_err(format!("kernel = {kernel:?}; expected 'none', 'huber', 'tukey' or 'cauchy'"))
+        })?,
+        kernel_scale,
+        trim_fraction,
+        voxel_sizes,
+        max_correspondence_distances,
+        max_iterations,
+        translation_tolerance,
+        rotation_tolerance,
+        relative_cost_tolerance,
+        degeneracy_ratio,
+        hold_weak_directions,
         min_fitness,
-    )?;
-    params.normal_compatibility = normal_compatibility;
-    params.normal_neighbours = normal_neighbours;
+        normal_neighbours,
+        normal_compatibility,
+    };
     let result = if let Ok(cloud) = target.cast::<PyCloudTarget>() {
         let t = &cloud.get().inner;
         run_detached(py, "icp", || core_icp::register(src, t, &init, &params))?

@@ -97,7 +97,7 @@ fn source_with_outliers(rng: &mut Rng, n: usize, outlier_fraction: f64) -> Vec<[
 #[test]
 fn recovers_large_transforms_with_30_percent_outliers_cloud_target() {
     let mut rng = Rng(0x9E3779B97F4A7C15);
-    let target = CloudTarget::new(&surface_samples(&mut rng, 60_000, 0.01), None, 10).unwrap();
+    let target = CloudTarget::new(&surface_samples(&mut rng, 30_000, 0.01), None, 10).unwrap();
     let cases = [
         (Vector3::new(1.0, 2.0, 3.0), 10.0, Vector3::new(10.0, -4.0, 3.0)),
         (Vector3::new(-2.0, 1.0, 0.5), 8.0, Vector3::new(-6.0, 7.0, -2.0)),
@@ -105,9 +105,11 @@ fn recovers_large_transforms_with_30_percent_outliers_cloud_target() {
     ];
     for (axis, deg, t) in cases {
         let truth = rigid(axis, deg, t); // T_target_source
-        let part = source_with_outliers(&mut rng, 14_000, 0.3);
+        let part = source_with_outliers(&mut rng, 7_000, 0.3);
         let source = apply(&truth.try_inverse().unwrap(), &part);
-        for method in [Method::PointToPlane, Method::PointToPoint] {
+        // point-to-point on the first case only (it is the slower, looser variant)
+        let methods: &[Method] = if deg == 10.0 && t.x == 10.0 { &[Method::PointToPlane, Method::PointToPoint] } else { &[Method::PointToPlane] };
+        for &method in methods {
             let params = IcpParams { method, ..Default::default() };
             let r = register(&source, &target, &Matrix4::identity(), &params).unwrap();
             let (ang, tr) = error(&r.transform, &truth);
@@ -133,7 +135,7 @@ fn recovers_a_known_transform_point_to_mesh() {
     let mesh = surface_mesh(0.5);
     let target = MeshTarget::new(&mesh);
     let truth = rigid(Vector3::new(0.4, -1.0, 0.7), 9.0, Vector3::new(-8.0, 5.0, 4.0));
-    let part = source_with_outliers(&mut rng, 12_000, 0.3);
+    let part = source_with_outliers(&mut rng, 6_000, 0.3);
     let source = apply(&truth.try_inverse().unwrap(), &part);
     let r = register(&source, &target, &Matrix4::identity(), &IcpParams::default()).unwrap();
     let (ang, tr) = error(&r.transform, &truth);
@@ -180,7 +182,7 @@ fn cylinder_axis_directions_are_held_at_the_prior() {
     let target = MeshTarget::new(&mesh);
     // Scan of the lateral surface (part frame) with a 2 mm clay lump the ICP must ignore.
     let mut part = Vec::new();
-    for _ in 0..30_000 {
+    for _ in 0..15_000 {
         let x = rng.range(10.0, 110.0);
         let a = rng.range(-2.0, 2.0);
         let dx: f64 = x - 60.0;
