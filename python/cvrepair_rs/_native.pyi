@@ -144,7 +144,8 @@ def icp(source: npt.NDArray[np.float64], target: IcpCloudTarget | Mesh,
         max_iterations: int = 60, translation_tolerance: float | None = None,
         rotation_tolerance: float = 1e-5, relative_cost_tolerance: float = 1e-6,
         degeneracy_ratio: float = 1e-3, hold_weak_directions: bool = True,
-        min_fitness: float = 0.3) -> dict[str, object]:
+        min_fitness: float = 0.3, normal_compatibility: float | None = None,
+        normal_neighbours: int = 10) -> dict[str, object]:
     """Robust coarse-to-fine ICP; returns T_target_source (4, 4), rmse, fitness, iterations,
     iterations_per_level, converged, stop_reason, distances (N,), inlier (N,), held,
     eigenvalue_ratios, kernel_scale, final_max_distance, spacing, levels, method, kernel."""
