@@ -81,20 +81,122 @@ def laser_to_frame(
     T_table_stage: npt.NDArray[np.float64],
     T_stage_part0: npt.NDArray[np.float64],
     frame: str = "part",
+    keep: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.int32]]:
     """Laser profile points (x, z (M, P) mm, NaN = invalid, dropped) to frame
     "laser" | "table" | "stage" | "part" per CONVENTIONS:
     p_P = inv(T_stage_part0) @ Rx(-theta) @ inv(T_table_stage) @ T_table_laser[station] @ (x, 0, z).
     theta (M,) rad; station (M,) index into T_table_laser (K, 4, 4). Returns (points (N, 3) mm,
-    profile (N,), index in profile (N,), station (N,)) in profile order.
+    profile (N,), index in profile (N,), station (N,)) in profile order. keep (M, P) bool
+    (e.g. from spike_filter) also drops the points where it is False.
     """
 
 def transform_points(T_a_b: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """p_a = T_a_b @ p_b for (N, 3) points in mm (parallel)."""
 
+def spike_filter(
+    x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    noise_mm: float,
+    k_sigma: float = 4.0,
+    floor_mm: float = 0.05,
+    window: int = 4,
+    max_index_span: int = 12,
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (M, P) of the spike / mixed-pixel filter along each profile (laser frame, mm).
+
+    A point is kept when the robust TLS line of its `window` valid neighbours on at least one
+    side passes within max(k_sigma * noise_mm * sqrt(1 + 1/n + d^2/Sxx), floor_mm) of it.
+    NaN points are never kept; points with < 2 neighbours on both sides are removed.
+    """
+
+def statistical_outliers(
+    points: npt.NDArray[np.float64], k: int = 16, std_ratio: float = 2.0
+) -> npt.NDArray[np.bool_]:
+    """Keep mask (N,): mean distance to k nearest others <= mean + std_ratio * std (mm)."""
+
+def voxel_downsample(points: npt.NDArray[np.float64], voxel_mm: float) -> npt.NDArray[np.int64]:
+    """Increasing indices of one point per occupied voxel (origin-aligned grid, edge voxel_mm);
+    the point nearest its voxel's centroid."""
+
+def estimate_normals(
+    points: npt.NDArray[np.float64], viewpoints: npt.NDArray[np.float64], k: int = 16
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """k-NN PCA normals (N, 3), oriented toward viewpoints ((3,) or (N, 3), mm, same frame),
+    and surface variation (N,) = l_min / trace (0 on a plane)."""
+
 # --- calib: conic fits, cylinder estimator (owner: calibration) ---
 
+def fit_circle(
+    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], method: str = "geometric", robust: str = "none",
+    max_iter: int = 50, min_points: int = 5,
+) -> dict:
+    """One circle through 2-D points (mm, any frame). method: kasa | pratt | taubin | hyper |
+    geometric; robust: none | huber | tukey. Returns center (2,), radius, std (3,) of
+    (x_c, y_c, r), rms, sigma, inliers (N,) bool, n_inliers. CalibrationError if degenerate."""
+def fit_ellipse(
+    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], fixed_minor: float | None = None, geometric: bool = True,
+    robust: str = "none", max_iter: int = 50, min_points: int = 6,
+) -> dict:
+    """Halir-Flusser direct ellipse + geometric refinement (semi-minor fixed if given). Returns
+    center, semi_major, semi_minor, angle (rad from +x), std (5,), rms, sigma, inliers, n_inliers."""
+def fit_circles_batch(
+    x: npt.NDArray[np.float64], z: npt.NDArray[np.float64], method: str = "geometric", robust: str = "none",
+    max_iter: int = 50, min_points: int = 5,
+) -> dict:
+    """A circle per row of (M, P) profile grids (mm, NaN = invalid), parallel, GIL released.
+    Returns params (M, 3) (x_c, z_c, r), std (M, 3), ok (M,), inliers (M, P), rms, sigma,
+    n_inliers (M,), errors [(row, message)] (failed rows hold 0, never NaN)."""
+def fit_ellipses_batch(
+    x: npt.NDArray[np.float64], z: npt.NDArray[np.float64], fixed_minor: float | None = None, geometric: bool = True,
+    robust: str = "none", max_iter: int = 50, min_points: int = 6,
+) -> dict:
+    """An ellipse per row of (M, P) profile grids; params (M, 5) = (x_c, z_c, a, b, angle)."""
+def circle_kcr_std(phi: npt.NDArray[np.float64], sigma: float) -> npt.NDArray[np.float64]:
+    """KCR bound on the std of (x_c, y_c, r) for points at polar angles phi (rad), noise sigma (mm)."""
+def fit_cylinder_joint(
+    x: npt.NDArray[np.float64], z: npt.NDArray[np.float64], theta: npt.NDArray[np.float64],
+    station: npt.NDArray[np.int64], T_stage_laser: npt.NDArray[np.float64], centre: list[float], radius: float,
+    free_rotation: list[bool], free_translation: list[list[bool]], free_centre: list[bool], free_radius: bool,
+    robust: str = "huber", max_iter: int = 30, min_points: int = 50, prior_std: list[float] | None = None,
+) -> dict:
+    """Joint robust LM of the scanner poses T_stage_laser (K, 4, 4) and the eccentric cylinder
+    (centre = c_y, c_z, w_y, w_z at theta = 0 in the stage frame; radius mm) over every valid
+    point of (M, P) laser-frame grids. Returns T_stage_laser, centre, radius, pivots (K,), names,
+    free, covariance (n, n) of the local parameters (docs/calibration.md), rms, sigma, n_points,
+    n_inliers, iterations, profile_rms (M,)."""
+
 # --- registration: ICP, signed distance (owner: registration) ---
+
+class IcpCloudTarget:
+    """Point-cloud ICP target (any consistent unit): k-d tree + unit normals, built once."""
+    def __init__(self, points: npt.NDArray[np.float64], normals: npt.NDArray[np.float64] | None = None,
+                 normal_neighbours: int = 10) -> None: ...
+    def __len__(self) -> int: ...
+    @property
+    def normals(self) -> npt.NDArray[np.float64] | None: ...
+
+def icp(source: npt.NDArray[np.float64], target: IcpCloudTarget | Mesh,
+        init: npt.NDArray[np.float64] | None = None, *, method: str = "point_to_plane",
+        kernel: str = "tukey", kernel_scale: float | None = None, trim_fraction: float = 1.0,
+        voxel_sizes: list[float] = ..., max_correspondence_distances: list[float] = ...,
+        max_iterations: int = 60, translation_tolerance: float | None = None,
+        rotation_tolerance: float = 1e-5, relative_cost_tolerance: float = 1e-6,
+        degeneracy_ratio: float = 1e-3, hold_weak_directions: bool = True,
+        min_fitness: float = 0.3, normal_compatibility: float | None = None,
+        normal_neighbours: int = 10) -> dict[str, object]:
+    """Robust coarse-to-fine ICP; returns T_target_source (4, 4), rmse, fitness, iterations,
+    iterations_per_level, converged, stop_reason, distances (N,), inlier (N,), held,
+    eigenvalue_ratios, kernel_scale, final_max_distance, spacing, levels, method, kernel."""
+    ...
+
+def signed_distance(mesh: Mesh, points: npt.NDArray[np.float64]) -> dict[str, npt.NDArray[np.generic]]:
+    """Signed distance (mesh frame, mm; > 0 outside): distance, closest, normal, face, sign_reliable."""
+    ...
+
+def cloud_spacing(points: npt.NDArray[np.float64]) -> float:
+    """Median nearest-neighbour spacing of a surface cloud, in its own units."""
+    ...
 
 # --- planning: tool path, collision, feed (owner: planning) ---
 
