@@ -54,19 +54,14 @@ def main() -> int:
         # Collision check alone, and its query rate.
         core = _native.generate_toolpath(hf.grid, hf.nominal_radius_mm, hf.excess_mm, T_stage_part0=tr["T_stage_part0"])
         tool = (p.holder_radius_mm, p.holder_length_mm, p.spindle_radius_mm, p.spindle_length_mm)
-        reps = 3
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            rep = _native.check_collisions(core, mesh, _cell_obstacles(p), tr["T_table_stage"], tr["T_stage_part0"], tool)
-        dt = (time.perf_counter() - t0) / reps
-        print(f"collision check: {rep['moves']} moves, {rep['queries']} shape queries in {1e3 * dt:.0f} ms = "
-              f"{rep['queries'] / dt:,.0f} queries/s (with the {mesh.num_triangles}-triangle CAD)")
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            rep = _native.check_collisions(core, None, _cell_obstacles(p), tr["T_table_stage"], tr["T_stage_part0"], tool)
-        dt = (time.perf_counter() - t0) / reps
-        print(f"collision check without the CAD (stock, chuck, table): {rep['queries']} queries in {1e3 * dt:.1f} ms = "
-              f"{rep['queries'] / dt:,.0f} queries/s")
+        for cad_mesh, label in ((mesh, f"with the {mesh.num_triangles}-triangle CAD"), (None, "stock, chuck and table only")):
+            reps = 3
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                rep = _native.check_collisions(core, cad_mesh, _cell_obstacles(p), tr["T_table_stage"], tr["T_stage_part0"], tool)
+            dt = (time.perf_counter() - t0) / reps
+            print(f"collision check ({label}): {rep['moves']} moves, {rep['queries']} shape queries in {1e3 * dt:.1f} ms = "
+                  f"{rep['queries'] / dt:,.0f} queries/s")
     return 0
 
 
