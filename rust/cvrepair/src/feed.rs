@@ -115,6 +115,17 @@ pub fn sample_polyline(points: &[[f64; 3]], n: usize) -> Result<PathSamples> {
         return Err(Error::input(format!("feed path: n_grid must be >= 3, got {n}")));
     }
     crate::error::ensure_finite(&points.iter().flatten().copied().collect::<Vec<_>>(), "feed path points")?;
+    // Repeated points carry no direction: drop them.
+    let mut kept: Vec<[f64; 3]> = Vec::with_capacity(points.len());
+    for p in points {
+        if kept.last().is_none_or(|l| dist(l, p) > 1e-9) {
+            kept.push(*p);
+        }
+    }
+    if kept.len() < 2 {
+        return Err(Error::input("feed path: all points coincide; expected a path longer than 1e-9 mm"));
+    }
+    let points = &kept[..];
     let mut cum = vec![0.0; points.len()];
     for i in 1..points.len() {
         cum[i] = cum[i - 1] + dist(&points[i], &points[i - 1]);
@@ -124,35 +135,55 @@ pub fn sample_polyline(points: &[[f64; 3]], n: usize) -> Result<PathSamples> {
         return Err(Error::input("feed path: total length is zero; expected a path longer than 1e-9 mm"));
     }
     let ds = length / (n - 1) as f64;
-    // Derivatives use a step no shorter than the longest polyline segment, so an arc given as
-    // chords gets its true curvature instead of spikes at the vertices.
-    let longest = cum.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
-    let h = ds.max(longest).min(length / 2.0);
-    let at = |sk: f64| -> [f64; 3] {
-        let sk = sk.clamp(0.0, length);
+    // Discrete curvature of a polyline: the turn at vertex v (angle theta_v between the unit
+    // tangents of its two segments) spread evenly over a window of width w_v = the shorter of
+    // those segments, centred on v: |q''| = theta_v / w_v along the turn's normal. An arc given
+    // as chords of length c then gets its true curvature c/R / c = 1/R everywhere, a sharp
+    // corner a finite spike whose integral is its angle, and a straight segment zero (a global
+    // finite-difference step would smear an arc's curvature over any long neighbouring line).
+    let nseg = points.len() - 1;
+    let tangent = |i: usize| -> [f64; 3] {
+        let l = (cum[i + 1] - cum[i]).max(1e-300);
+        let (a, b) = (points[i], points[i + 1]);
+        [(b[0] - a[0]) / l, (b[1] - a[1]) / l, (b[2] - a[2]) / l]
+    };
+    // turn[v] for interior vertices v = 1..nseg-1: curvature vector and half window.
+    let mut turn: Vec<([f64; 3], f64)> = vec![([0.0; 3], 0.0); points.len()];
+    for v in 1..nseg {
+        let (t1, t2) = (tangent(v - 1), tangent(v));
+        let d = [t2[0] - t1[0], t2[1] - t1[1], t2[2] - t1[2]];
+        let dn = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let cosang = (t1[0] * t2[0] + t1[1] * t2[1] + t1[2] * t2[2]).clamp(-1.0, 1.0);
+        let w = (cum[v] - cum[v - 1]).min(cum[v + 1] - cum[v]).max(ds);
+        if dn > 1e-15 {
+            let k = cosang.acos() / w;
+            turn[v] = ([k * d[0] / dn, k * d[1] / dn, k * d[2] / dn], 0.5 * w);
+        }
+    }
+    let s: Vec<f64> = (0..n).map(|k| (k as f64 * ds).min(length)).collect();
+    let mut q = Vec::with_capacity(n);
+    let mut dq = Vec::with_capacity(n);
+    let mut ddq = Vec::with_capacity(n);
+    for &sk in &s {
         let seg = match cum.partition_point(|&c| c <= sk) {
             0 => 0,
-            p => (p - 1).min(points.len() - 2),
+            p => (p - 1).min(nseg - 1),
         };
         let l = (cum[seg + 1] - cum[seg]).max(1e-300);
         let t = ((sk - cum[seg]) / l).clamp(0.0, 1.0);
         let (a, b) = (points[seg], points[seg + 1]);
-        [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2])]
-    };
-    let s: Vec<f64> = (0..n).map(|k| k as f64 * ds).collect();
-    let q: Vec<[f64; 3]> = s.iter().map(|&sk| at(sk)).collect();
-    let mut dq = vec![[0.0; 3]; n];
-    let mut ddq = vec![[0.0; 3]; n];
-    for k in 0..n {
-        // One-sided near the ends: the centre of the stencil stays inside [h, L - h].
-        let sc = s[k].clamp(h, length - h);
-        let (qm, q0, qp) = (at(sc - h), at(sc), at(sc + h));
-        let (fm, fp) = (at(s[k] - h), at(s[k] + h));
-        let span = (s[k] + h).min(length) - (s[k] - h).max(0.0);
-        for i in 0..3 {
-            dq[k][i] = (fp[i] - fm[i]) / span;
-            ddq[k][i] = (qp[i] - 2.0 * q0[i] + qm[i]) / (h * h);
+        q.push([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2])]);
+        dq.push(tangent(seg));
+        let mut c = [0.0; 3];
+        for v in [seg, seg + 1] {
+            let (kv, half) = turn[v];
+            if half > 0.0 && (sk - cum[v]).abs() <= half * (1.0 + 1e-9) {
+                for i in 0..3 {
+                    c[i] += kv[i];
+                }
+            }
         }
+        ddq.push(c);
     }
     Ok(PathSamples { s, q, dq, ddq })
 }
@@ -558,6 +589,25 @@ mod tests {
         for k in 20..280 {
             let c = (p.ddq[k][0].powi(2) + p.ddq[k][1].powi(2)).sqrt();
             assert!((c - 0.05).abs() < 0.05 * 0.05, "curvature {c} at {k}");
+        }
+    }
+
+    #[test]
+    fn a_long_line_does_not_smear_the_curvature_of_the_arc_after_it() {
+        // 50 mm line, then a quarter arc r = 3 mm as 12 chords (a lead-out).
+        let mut pts = vec![[0.0, 0.0, 0.0], [50.0, 0.0, 0.0]];
+        for k in 1..=12 {
+            let a = std::f64::consts::FRAC_PI_2 * k as f64 / 12.0;
+            pts.push([50.0 + 3.0 * a.sin(), 0.0, 3.0 * (1.0 - a.cos())]);
+        }
+        let p = sample_polyline(&pts, 2000).unwrap();
+        for k in 0..p.s.len() {
+            let c = (p.ddq[k][0].powi(2) + p.ddq[k][2].powi(2)).sqrt();
+            if p.s[k] < 49.0 {
+                assert!(c == 0.0, "curvature {c} on the line at s = {}", p.s[k]);
+            } else if p.s[k] > 50.5 && p.s[k] < 50.0 + 3.0 * std::f64::consts::FRAC_PI_2 - 0.5 {
+                assert!((c - 1.0 / 3.0).abs() < 0.02, "curvature {c} on the arc at s = {}", p.s[k]);
+            }
         }
     }
 
