@@ -24,9 +24,9 @@ def test_plan_from_identify_outputs_cuts_the_true_lump(simulated, tmp_path) -> N
                    allow_nominal=True)
     ins.write(tmp_path)
     defects = read_json(tmp_path / "defects.json")
-    pts = load_defect_points(tmp_path / "defects.json")
+    assert len(load_defect_points(tmp_path / "defects.json")) > 100
     tp = plan(defects, {"T_robot_table": Cell(SimConfig.preset_config("paper"), seed=0).T_robot_table}, folder / "pipe.stl",
-              defect_points=pts, calibration={"T_table_stage": tr["T_table_stage"]})
+              defects_path=tmp_path / "defects.json", calibration={"T_table_stage": tr["T_table_stage"]})
     cfg = SimConfig.preset_config("paper").parts
     R = cfg.radius_mm
     (x0, th0), (a, b) = cfg.lump_centre, cfg.lump_semi_axes_mm

@@ -634,12 +634,14 @@ def plan(
     defect_points: np.ndarray | None = None,
     calibration: dict[str, Any] | None = None,
     defect_index: int | None = None,
+    defects_path: str | os.PathLike[str] | None = None,
 ) -> ToolPath:
     """Plan the repair of the excess defects of ``defects_json`` (CONVENTIONS, part frame).
 
     ``handeye`` gives ``T_robot_table``; ``calibration`` (calibration.json) ``T_table_stage``
     (identity when None); ``defects_json["registration"]["T_stage_part0"]`` the part's mounting.
-    ``defect_points`` (N, 3) part-frame points of the defects (identify's ``defect_points.ply``).
+    ``defect_points`` (N, 3) part-frame points of the defects; when None they are read beside
+    ``defects_path`` (:func:`load_defect_points`: identify's ``defect_NN.ply``).
     All excess defects (or only ``defect_index``) are merged into one height field.
     """
     p = params or PlanParams()
@@ -667,8 +669,10 @@ def plan(
         raise InputError("defects.json: missing registration.T_stage_part0 (the part's mounting)")
     T_ts = np.eye(4) if calibration is None else np.asarray(calibration["T_table_stage"], float)
     if defect_points is None:
-        raise InputError("plan: defect_points (part-frame (N, 3) points of the defect) are required; "
-                         "use load_defect_points(defects.json path)")
+        if defects_path is None:
+            raise InputError("plan: give defect_points (part-frame (N, 3) points of the defects) or defects_path "
+                             "(the defects.json whose point clouds identify wrote beside it)")
+        defect_points = load_defect_points(defects_path, defects_json)
     pts = np.asarray(defect_points, float)
     inside = np.all((pts >= lo - 1.0) & (pts <= hi + 1.0), axis=1)
     if not inside.any():

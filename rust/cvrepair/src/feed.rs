@@ -383,7 +383,6 @@ pub fn schedule(path: &PathSamples, limits: &FeedLimits) -> Result<FeedSchedule>
         cones.push(SupportedConeT::SecondOrderConeT(3));
     }
     let nrow = row;
-    drop(add);
     let a_mat = CscMatrix::new_from_triplets(nrow, nvar, rows_i, cols_j, vals);
     let p_mat = CscMatrix::zeros((nvar, nvar));
     // Objective normalised by a rough time estimate so its terms are O(1 / K).

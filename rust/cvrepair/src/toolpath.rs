@@ -590,7 +590,7 @@ pub fn generate(hf: &HeightField, cutter: &Cutter, p: &PathParams) -> Result<Too
             nom.iter().map(|r| r + p.finishing_allowance).collect()
         };
         // Cells with stock above this layer's target.
-        let thresh = if finishing { 0.5 * tol } else { 0.5 * tol };
+        let thresh = 0.5 * tol;
         let mut rows_with: Vec<bool> = vec![false; g.n_phi];
         for (j, flag) in rows_with.iter_mut().enumerate() {
             *flag = (0..g.n_x).any(|i| sweep.top[g.idx(j, i)] - level[g.idx(j, i)] > thresh);
