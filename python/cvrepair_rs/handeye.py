@@ -263,7 +263,8 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
     ``axial_mm``, ``arc_mm``) and the fitted cylinder."""
     p = params or HandEyeParams()
     P = np.asarray(cloud.points, float)
-    c0, u, r = _fit_cylinder(P)
+    # The cylinder has 5 parameters: 200 k points fix them far below the scanner noise.
+    c0, u, r = _fit_cylinder(P[:: max(1, len(P) // 200_000)])
     Rf = _cylinder_frame(u)
     L = (P - c0) @ Rf  # (s, e1, e2) coordinates
     s, phi = L[:, 0], np.arctan2(L[:, 2], L[:, 1])
@@ -362,8 +363,8 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
         ring = win & (np.abs(np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1]) - rr) < 1.6)
         lat = np.stack([s, rho * np.sin(dphi)], 1)
         lat_in = np.stack([s, (r if p.hole_walls == "radial" else rho) * np.sin(dphi)], 1)
-        rec["_inside"] = lat_in[ring & (np.abs(h - floor) < p.surface_tol_mm)]
-        rec["_outside"] = lat[ring & (np.abs(h) < p.surface_tol_mm)]
+        rec["_inside"] = _thin(lat_in[ring & (np.abs(h - floor) < p.surface_tol_mm)])
+        rec["_outside"] = _thin(lat[ring & (np.abs(h) < p.surface_tol_mm)])
         rec["_frame"] = (phc, cc.copy())
         if s[members].min() < s_lo + 1.0 or s[members].max() > s_hi - 1.0:
             rec.update(status="rejected", reason="partial: the hole touches the end of the scanned surface")
@@ -418,6 +419,14 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
         for key in ("_inside", "_outside", "_frame"):
             h_.pop(key, None)
     return {"holes": holes, "cylinder": {"point": c0, "axis": u, "radius_mm": r}}
+
+
+def _thin(pts: np.ndarray, most: int = 5000) -> np.ndarray:
+    """At most ``most`` samples, evenly thinned (dense scanners put thousands around each rim;
+    a few thousand already pin the centre far below the pitch)."""
+    if len(pts) <= most:
+        return pts
+    return pts[np.linspace(0, len(pts) - 1, most).astype(np.int64)]
 
 
 def _centre_posterior(inside: np.ndarray, outside: np.ndarray, radius: float, guess: np.ndarray, half: float,
