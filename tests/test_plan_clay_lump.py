@@ -157,3 +157,11 @@ def test_exports(planned, tmp_path) -> None:
     t = np.array([float(r.split(",")[4]) for r in rows[1:]])
     assert np.all(np.diff(t) >= -1e-9) and t[-1] == pytest.approx(planned.cycle_time_s, rel=1e-6)
     assert files["toolpath.png"].stat().st_size > 10_000
+    # The TCP quaternion turns +z_F onto the robot-frame tool axis of its pass.
+    row = next(r.split(",") for r in rows[1:] if r.split(",")[3] == "cut")
+    w, x, y, z = map(float, row[8:12])
+    zf = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+    assert np.allclose(zf, planned.passes[int(row[1])]["axes_R"][0], atol=1e-6)
+    # Inverse-time feeds: F = 1 / minutes of the move, so the programme time adds up.
+    link_t = sum(float(l["time_s"]) for l in planned.links)
+    assert link_t > 0 and link_t < planned.cycle_time_s
