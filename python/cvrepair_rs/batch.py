@@ -878,9 +878,10 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
     died is retried up to ``max_attempts`` attempts in all.
 
     ``task`` replaces the per-archive function (default :func:`process_archive`, the real
-    pipeline); it is called as ``task(path, settings)`` in a worker and must return an
-    :class:`ArchiveResult`. ``params`` maps ``identify`` / ``calibration`` / ``reconstruct`` to
-    those stages' parameters.
+    pipeline); it is called as ``task(path, settings)`` (plus ``companions=`` for the
+    non-cross-section scans of a calibration set) in a worker and must return an
+    :class:`ArchiveResult`. ``params`` maps ``identify`` / ``calibration`` to those stages'
+    parameters (validated before anything runs).
     """
     task = task or process_archive
     if max_attempts < 1:
@@ -901,43 +902,7 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
     run_id = f"{_dt.datetime.now(_dt.UTC):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
 
     with _exclusive(out):
-        existing = read_records(out)
-        by_key = {r["key"]: (name, r) for name, r in existing.items()
-                  if r.get("key") and r.get("settings_sha256") == settings.settings_sha256}
-        row_names: list[str] = []  # the result folder of each input, in input order
-        todo: list[ArchiveJob] = []
-        queued: set[str] = set()
-        hashes = dict(zip(paths, _hash_all(paths), strict=True))
-        companions_of = _calibration_sets(paths, settings.calibration)
-        for p, content in hashes.items():
-            stem = _safe_name(p.stem)
-            if isinstance(content, OSError):
-                exc = content
-                # Unreadable: a failed row now, and retried on every rerun (no content key).
-                name = f"{stem}-unreadable-{hashlib.sha256(str(p).encode()).hexdigest()[:12]}"
-                job = ArchiveJob(str(p), "", "", name, task)
-                _write_output(out, _failed_output(job, settings, run_id, type(exc).__name__,
-                                                  f"{p}: cannot read the archive ({exc})"))
-                row_names.append(name)
-                continue
-            companions = companions_of.get(p, ())
-            key = f"{content[:32]}-{settings.settings_sha256[:16]}"
-            if companions:
-                extra = "".join(hashes[c] for c in companions if isinstance(hashes[c], str))
-                key += "-" + hashlib.sha256(extra.encode()).hexdigest()[:8]
-            hit = by_key.get(key)
-            if hit is not None and _counts_as_done(hit[1], retry_failed):
-                row_names.append(hit[0])
-                continue
-            name = (hit[0] if hit is not None
-                    else f"{stem}-{hashlib.sha256(key.encode()).hexdigest()[:16]}")
-            row_names.append(name)
-            if key not in queued:  # the same bytes under two names are processed once
-                queued.add(key)
-                todo.append(ArchiveJob(str(p), content, key, name, task,
-                                       companions=tuple(str(c) for c in companions)))
-                by_key[key] = (name, {})
-
+        row_names, todo = _plan(paths, settings, task, out, run_id, retry_failed)
         _write_manifest(out, settings, run_id, len(paths), len(todo))
         with _progress(len(todo), progress) as bar:
             bar_task = bar.add_task("batch", total=len(todo), failed=0)
@@ -971,6 +936,48 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
         write_table(table, out)
         _write_manifest(out, settings, run_id, len(paths), len(todo), finished=True)
     return table
+
+
+def _plan(paths: Sequence[Path], settings: BatchSettings, task: Callable[..., ArchiveResult],
+          out: Path, run_id: str, retry_failed: bool) -> tuple[list[str], list[ArchiveJob]]:
+    """The result folder of every input (in input order) and the jobs still to do: inputs whose
+    key (content + settings [+ companions]) has a finished record are skipped, identical bytes
+    under two names are processed once, and unreadable inputs get their failed record now."""
+    existing = read_records(out)
+    by_key = {r["key"]: (name, r) for name, r in existing.items()
+              if r.get("key") and r.get("settings_sha256") == settings.settings_sha256}
+    row_names: list[str] = []
+    todo: list[ArchiveJob] = []
+    queued: set[str] = set()
+    hashes = dict(zip(paths, _hash_all(paths), strict=True))
+    companions_of = _calibration_sets(paths, settings.calibration)
+    for p, content in hashes.items():
+        stem = _safe_name(p.stem)
+        if isinstance(content, OSError):
+            # Unreadable: a failed row now, and retried on every rerun (no content key).
+            name = f"{stem}-unreadable-{hashlib.sha256(str(p).encode()).hexdigest()[:12]}"
+            job = ArchiveJob(str(p), "", "", name, task)
+            _write_output(out, _failed_output(job, settings, run_id, type(content).__name__,
+                                              f"{p}: cannot read the archive ({content})"))
+            row_names.append(name)
+            continue
+        companions = companions_of.get(p, ())
+        key = f"{content[:32]}-{settings.settings_sha256[:16]}"
+        if companions:
+            extra = "".join(h for c in companions if isinstance(h := hashes[c], str))
+            key += "-" + hashlib.sha256(extra.encode()).hexdigest()[:8]
+        hit = by_key.get(key)
+        if hit is not None and _counts_as_done(hit[1], retry_failed):
+            row_names.append(hit[0])
+            continue
+        name = hit[0] if hit is not None else f"{stem}-{hashlib.sha256(key.encode()).hexdigest()[:16]}"
+        row_names.append(name)
+        if key not in queued:
+            queued.add(key)
+            todo.append(ArchiveJob(str(p), content, key, name, task,
+                                   companions=tuple(str(c) for c in companions)))
+            by_key[key] = (name, {})
+    return row_names, todo
 
 
 def _peek(path: Path) -> tuple[str, str] | None:
