@@ -277,7 +277,8 @@ KILL_SCRIPT = textwrap.dedent("""
 
     if __name__ == "__main__":
         run_batch([{scans!r}], calibration={calib!r}, cad={cad!r}, out_dir={out!r}, workers=2,
-                  task=count_points, params={{"identify": {{"delay_s": 0.3}}}})
+                  task=count_points, params={{"identify": {{"delay_s": 0.3}}}},
+                  table_interval_s=0.0)
 """)
 
 
@@ -303,7 +304,10 @@ def test_batch_killed_midway_and_rerun_matches_an_uninterrupted_run(archives, ce
     done_before = {name: (rec["run_id"], rec["finished_utc"])
                    for name, rec in read_records(out).items()}
     assert 5 <= len(done_before) < 15, "the kill came too late to leave work undone"
-    assert not (out / "results.parquet").exists()
+    # the table rewritten as the batch went holds finished archives only, nearly all of them
+    partial = pq.read_table(out / "results.parquet").to_pylist()
+    assert {r["result_dir"] for r in partial} <= set(done_before)
+    assert len(partial) >= len(done_before) - 1  # killed between a record and its table at worst
 
     params = {"identify": {"delay_s": 0.3}}
     resumed = run_batch([archives], **cell, out_dir=out, workers=2, task=count_points,

@@ -858,7 +858,8 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
               params: Mapping[str, Any] | None = None,
               task: Callable[[str, BatchSettings], ArchiveResult] | None = None,
               rust_threads: int | None = None, max_attempts: int = 3,
-              retry_failed: bool = False, progress: bool = False) -> pa.Table:
+              retry_failed: bool = False, progress: bool = False,
+              table_interval_s: float = 60.0) -> pa.Table:
     """Process every archive of ``inputs``; return the result table (one row per archive).
 
     ``calibration`` is a ``calibration.json``, ``cad`` the part's CAD mesh (STL/OBJ/PLY, mm,
@@ -881,7 +882,8 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
     pipeline); it is called as ``task(path, settings)`` (plus ``companions=`` for the
     non-cross-section scans of a calibration set) in a worker and must return an
     :class:`ArchiveResult`. ``params`` maps ``identify`` / ``calibration`` to those stages'
-    parameters (validated before anything runs).
+    parameters (validated before anything runs). While the batch runs, the table of the
+    archives done so far is rewritten at most every ``table_interval_s`` seconds.
     """
     task = task or process_archive
     if max_attempts < 1:
@@ -904,15 +906,23 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
     with _exclusive(out):
         row_names, todo = _plan(paths, settings, task, out, run_id, retry_failed)
         _write_manifest(out, settings, run_id, len(paths), len(todo))
+        # records by result folder: those done before, then each one as it is written
+        known = read_records(out)
+        last_table = time.monotonic()
         with _progress(len(todo), progress) as bar:
             bar_task = bar.add_task("batch", total=len(todo), failed=0)
             failed = 0
 
             def on_output(job: ArchiveJob, output: dict[str, Any]) -> None:
-                nonlocal failed
+                nonlocal failed, last_table
                 record = _write_output(out, output)
+                known[record["result_dir"]] = record
                 failed += record["status"] != "ok"
                 bar.update(bar_task, advance=1, failed=failed)
+                if time.monotonic() - last_table > table_interval_s:
+                    # a table of what is done so far, for whoever watches a long batch
+                    write_table(_table_of(paths, row_names, known), out)
+                    last_table = time.monotonic()
 
             if not todo:
                 pass
@@ -926,16 +936,23 @@ def run_batch(inputs: Iterable[str | os.PathLike[str]], *, calibration: str | os
                 _run_local(todo, settings, run_id, on_output, workers=min(n_workers, len(todo)),
                            rust_threads=threads, max_attempts=max_attempts)
 
-        records = read_records(out)
-        rows = []
-        for p, name in zip(paths, row_names, strict=True):
-            rec = dict(records[name])
-            rec["path"] = str(p)  # identical bytes under two names share one record
-            rows.append(rec)
-        table = records_table(rows)
+        # the final table comes from the records on disk, the ground truth
+        table = _table_of(paths, row_names, read_records(out))
+        if table.num_rows != len(paths):
+            raise CvRepairError(f"{out}: {len(paths) - table.num_rows} archives have no record "
+                                "after the batch; rerun it to finish them")
         write_table(table, out)
         _write_manifest(out, settings, run_id, len(paths), len(todo), finished=True)
     return table
+
+
+def _table_of(paths: Sequence[Path], row_names: Sequence[str],
+              records: Mapping[str, Mapping[str, Any]]) -> pa.Table:
+    """Rows of the inputs that have a record, in input order, each with its own path (identical
+    bytes under two names share one record)."""
+    rows = [{**records[name], "path": str(p)}
+            for p, name in zip(paths, row_names, strict=True) if name in records]
+    return records_table(rows)
 
 
 def _plan(paths: Sequence[Path], settings: BatchSettings, task: Callable[..., ArchiveResult],
