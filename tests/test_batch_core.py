@@ -84,7 +84,7 @@ def kill_once(path: str, settings: BatchSettings) -> ArchiveResult:
     """Stand-in task whose worker process is SIGKILLed the first time it meets a 'victim'."""
     marker = Path(path + ".killed")
     if "victim" in Path(path).name and not marker.exists():
-        marker.write_text("x")
+        marker.write_text(str(os.getpid()))
         os.kill(os.getpid(), signal.SIGKILL)
     return count_points(path, settings)
 
@@ -241,6 +241,7 @@ def test_killed_worker_task_is_retried(archives, cell, tmp_path) -> None:
     assert (archives / "part_02_victim.h5.killed").exists()  # the worker really was killed
     victim = rows["part_02_victim.h5"]
     assert victim["status"] == "ok" and victim["attempts"] == 2
+    assert victim["worker"].split(":")[1] != (archives / "part_02_victim.h5.killed").read_text()
     assert victim["n_points"] == expected_points(archives / "part_02_victim.h5")
     assert sum(r["status"] == "ok" for r in rows.values()) == 6
     reference = run_batch([archives], **cell, out_dir=tmp_path / "ref", workers=0,
@@ -372,8 +373,8 @@ def test_dask_worker_killed_midtask_is_rescheduled(archives, cell, tmp_path) -> 
     assert victim["status"] == "ok"
     assert victim["n_points"] == expected_points(archives / "part_02_victim.h5")
     assert sum(r["status"] == "ok" for r in rows.values()) == 6
-    pids = {r["worker"] for r in rows.values()}
-    assert len(pids) >= 2, "the nanny should have restarted the worker in a new process"
+    killed_pid = (archives / "part_02_victim.h5.killed").read_text()
+    assert victim["worker"].split(":")[1] != killed_pid  # redone by the restarted worker
 
 
 def test_unreadable_archive_is_a_failed_row_retried_on_rerun(archives, cell, tmp_path,
