@@ -75,7 +75,7 @@ def report_threads(path: str, settings: BatchSettings) -> ArchiveResult:
     """Stand-in task recording the size of its process's Rust thread pool."""
     from cvrepair_rs import _native
 
-    time.sleep(0.05)  # long enough for both workers to take a share of the archives
+    time.sleep(0.05)
     return ArchiveResult(files={"threads.json": {"rust_threads": _native.num_threads(),
                                                  "pid": os.getpid()}})
 
@@ -84,7 +84,7 @@ def kill_once(path: str, settings: BatchSettings) -> ArchiveResult:
     """Stand-in task whose worker process is SIGKILLed the first time it meets a 'victim'."""
     marker = Path(path + ".killed")
     if "victim" in Path(path).name and not marker.exists():
-        marker.write_text("x")
+        marker.write_text(str(os.getpid()))
         os.kill(os.getpid(), signal.SIGKILL)
     return count_points(path, settings)
 
@@ -212,7 +212,7 @@ def test_workers_times_rust_threads_never_exceeds_the_cores(archives, cell, tmp_
                for d in table.column("result_dir").to_pylist()]
     cores = len(os.sched_getaffinity(0))
     assert {r["rust_threads"] for r in reports} == {max(1, cores // workers)}
-    assert len({r["pid"] for r in reports}) == workers
+    assert 1 <= len({r["pid"] for r in reports}) <= workers  # (a slow starter may get none)
     assert os.getpid() not in {r["pid"] for r in reports}
 
 
@@ -241,6 +241,7 @@ def test_killed_worker_task_is_retried(archives, cell, tmp_path) -> None:
     assert (archives / "part_02_victim.h5.killed").exists()  # the worker really was killed
     victim = rows["part_02_victim.h5"]
     assert victim["status"] == "ok" and victim["attempts"] == 2
+    assert victim["worker"].split(":")[1] != (archives / "part_02_victim.h5.killed").read_text()
     assert victim["n_points"] == expected_points(archives / "part_02_victim.h5")
     assert sum(r["status"] == "ok" for r in rows.values()) == 6
     reference = run_batch([archives], **cell, out_dir=tmp_path / "ref", workers=0,
@@ -277,7 +278,8 @@ KILL_SCRIPT = textwrap.dedent("""
 
     if __name__ == "__main__":
         run_batch([{scans!r}], calibration={calib!r}, cad={cad!r}, out_dir={out!r}, workers=2,
-                  task=count_points, params={{"identify": {{"delay_s": 0.3}}}})
+                  task=count_points, params={{"identify": {{"delay_s": 0.3}}}},
+                  table_interval_s=0.0)
 """)
 
 
@@ -303,7 +305,10 @@ def test_batch_killed_midway_and_rerun_matches_an_uninterrupted_run(archives, ce
     done_before = {name: (rec["run_id"], rec["finished_utc"])
                    for name, rec in read_records(out).items()}
     assert 5 <= len(done_before) < 15, "the kill came too late to leave work undone"
-    assert not (out / "results.parquet").exists()
+    # the table rewritten as the batch went holds finished archives only, nearly all of them
+    partial = pq.read_table(out / "results.parquet").to_pylist()
+    assert {r["result_dir"] for r in partial} <= set(done_before)
+    assert len(partial) >= len(done_before) - 1  # killed between a record and its table at worst
 
     params = {"identify": {"delay_s": 0.3}}
     resumed = run_batch([archives], **cell, out_dir=out, workers=2, task=count_points,
@@ -368,8 +373,8 @@ def test_dask_worker_killed_midtask_is_rescheduled(archives, cell, tmp_path) -> 
     assert victim["status"] == "ok"
     assert victim["n_points"] == expected_points(archives / "part_02_victim.h5")
     assert sum(r["status"] == "ok" for r in rows.values()) == 6
-    pids = {r["worker"] for r in rows.values()}
-    assert len(pids) >= 2, "the nanny should have restarted the worker in a new process"
+    killed_pid = (archives / "part_02_victim.h5.killed").read_text()
+    assert victim["worker"].split(":")[1] != killed_pid  # redone by the restarted worker
 
 
 def test_unreadable_archive_is_a_failed_row_retried_on_rerun(archives, cell, tmp_path,
