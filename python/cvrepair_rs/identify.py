@@ -100,10 +100,12 @@ class DeviationGrid:
 
     @property
     def dtheta(self) -> float:
+        """Cell size along theta, rad."""
         return float(2 * np.pi / self.theta_rad.shape[0])
 
     @property
     def dx(self) -> float:
+        """Cell size along x, mm."""
         return float(self.x_mm[1] - self.x_mm[0]) if self.x_mm.shape[0] > 1 else 1.0
 
 

@@ -58,13 +58,13 @@ impl PyCloudTarget {
 
     /// Number of target points.
     fn __len__(&self) -> usize {
-        self.inner.tree().len()
+        self.inner.len()
     }
 
     /// The unit normals (M, 3) used for point-to-plane (estimated or given), or None.
     #[getter]
     fn normals<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
-        self.inner.normals().map(|n| points_out(py, n.to_vec())).transpose()
+        self.inner.normals().map(|n| points_out(py, n)).transpose()
     }
 }
 

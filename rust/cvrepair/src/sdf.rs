@@ -137,9 +137,13 @@ pub fn signed_distance(mesh: &Mesh, points: &[f64]) -> Result<SignedDistances> {
         [(a.x + b.x + c.x) / 3.0, (a.y + b.y + c.y) / 3.0, (a.z + b.z + c.z) / 3.0]
     }));
     let bound_tree = crate::knn::KdTree::new(&anchors)?;
-    let per_point: Vec<(f64, [f64; 3], [f64; 3], u32, bool)> = points
-        .par_chunks_exact(3)
-        .map(|q| {
+    // Query in Morton order (cache-friendly BVH and k-d tree walks), then scatter back.
+    let rows: &[[f64; 3]] = points.as_chunks::<3>().0;
+    let order = crate::icp::prep::morton_order(rows);
+    let sorted: Vec<(f64, [f64; 3], [f64; 3], u32, bool)> = order
+        .par_iter()
+        .map(|&i| {
+            let q = &rows[i];
             let p = Point3::new(q[0], q[1], q[2]);
             let (_, bound) = bound_tree.nearest(&[q[0], q[1], q[2]]);
             let (proj, (tri_id, loc)) = tm
@@ -167,6 +171,10 @@ pub fn signed_distance(mesh: &Mesh, points: &[f64]) -> Result<SignedDistances> {
             (signed, [proj.point.x, proj.point.y, proj.point.z], [normal.x, normal.y, normal.z], tri_id, reliable)
         })
         .collect();
+    let mut per_point = vec![(0.0, [0.0; 3], [0.0; 3], 0u32, true); sorted.len()];
+    for (k, &i) in order.iter().enumerate() {
+        per_point[i] = sorted[k];
+    }
     let n = per_point.len();
     let mut out = SignedDistances {
         distance: Vec::with_capacity(n),

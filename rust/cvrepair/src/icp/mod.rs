@@ -499,6 +499,11 @@ pub fn register(source: &[[f64; 3]], target: &dyn Target, init: &Matrix4<f64>, p
     let mut per_level = Vec::with_capacity(levels.len());
     let mut last: Option<LevelOutcome> = None;
     let d_final = levels.last().map(|l| l.1).unwrap_or(3.0 * h);
+    // Work in Morton order (cache-friendly queries); results go back to input order at the end.
+    let order = prep::morton_order(source);
+    let input = source;
+    let sorted: Vec<[f64; 3]> = order.iter().map(|&i| input[i]).collect();
+    let source: &[[f64; 3]] = &sorted;
     let source_normals = match params.normal_compatibility {
         Some(_) => Some(prep::target_normals(source, params.normal_neighbours)?),
         None => None,
@@ -519,13 +524,17 @@ pub fn register(source: &[[f64; 3]], target: &dyn Target, init: &Matrix4<f64>, p
     let last = last.ok_or_else(|| Error::input("ICP needs at least one level"))?;
     let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
     let tr = t.fixed_view::<3, 1>(0, 3).into_owned();
-    let distances: Vec<f64> = source
+    let sorted_distances: Vec<f64> = source
         .par_iter()
         .map(|s| {
             let q = rot * as_vec3(s) + tr;
             target.closest(&q, f64::INFINITY).map(|m| m.distance).unwrap_or(f64::MAX)
         })
         .collect();
+    let mut distances = vec![0.0; input.len()];
+    for (k, &i) in order.iter().enumerate() {
+        distances[i] = sorted_distances[k];
+    }
     let inlier: Vec<bool> = distances.iter().map(|d| *d <= d_final).collect();
     let n_in = inlier.iter().filter(|b| **b).count();
     let fitness = n_in as f64 / source.len() as f64;

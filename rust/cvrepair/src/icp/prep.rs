@@ -57,6 +57,43 @@ pub fn spacing(points: &[[f64; 3]]) -> Result<f64> {
     Ok(nn[mid])
 }
 
+/// A permutation that sorts `points` along a Morton (Z-order) curve of their bounding box.
+///
+/// Why: a k-d tree query touches the nodes near its point. Queries issued in spatial order hit
+/// nodes that are still in cache; in random order (a shuffled or uniformly sampled cloud) every
+/// query misses, which costs several times the search itself at a million points. Scans arrive in
+/// scan order and are already coherent; sorting makes every input behave like one.
+pub fn morton_order(points: &[[f64; 3]]) -> Vec<usize> {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let scale: Vec<f64> = (0..3).map(|k| if hi[k] > lo[k] { ((1u64 << 21) - 1) as f64 / (hi[k] - lo[k]) } else { 0.0 }).collect();
+    // Spread the low 21 bits of v so that two zero bits separate each (bit interleaving).
+    fn spread(mut v: u64) -> u64 {
+        v &= 0x1f_ffff;
+        v = (v | (v << 32)) & 0x1f00000000ffff;
+        v = (v | (v << 16)) & 0x1f0000ff0000ff;
+        v = (v | (v << 8)) & 0x100f00f00f00f00f;
+        v = (v | (v << 4)) & 0x10c30c30c30c30c3;
+        (v | (v << 2)) & 0x1249249249249249
+    }
+    let mut keyed: Vec<(u64, usize)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let q: Vec<u64> = (0..3).map(|k| ((p[k] - lo[k]) * scale[k]) as u64).collect();
+            (spread(q[0]) | (spread(q[1]) << 1) | (spread(q[2]) << 2), i)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
 /// Indices of the source points of one pyramid level: one representative per voxel of edge
 /// `voxel` ([`crate::filters::voxel_downsample`]), or all points when `voxel <= 0`.
 pub fn level_indices(points: &[[f64; 3]], voxel: f64) -> Result<Vec<usize>> {
@@ -96,6 +133,18 @@ mod tests {
         // The patch path of large clouds gives the same answer.
         let h = spacing(&grid(500, 0.1)).unwrap();
         assert!((h - 0.1).abs() < 1e-9, "{h}");
+    }
+
+    #[test]
+    fn morton_order_is_a_permutation_that_groups_neighbours() {
+        let pts = vec![[9.0, 9.0, 9.0], [0.0, 0.0, 0.0], [9.1, 9.0, 9.0], [0.1, 0.0, 0.0]];
+        let order = morton_order(&pts);
+        let mut sorted = order.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, vec![0, 1, 2, 3]);
+        let pos = |i: usize| order.iter().position(|&j| j == i).unwrap();
+        assert_eq!((pos(1) as i64 - pos(3) as i64).abs(), 1);
+        assert_eq!((pos(0) as i64 - pos(2) as i64).abs(), 1);
     }
 
     #[test]

@@ -49,10 +49,13 @@ pub fn bbox_diagonal(points: &[[f64; 3]]) -> f64 {
     ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt()
 }
 
-/// A point-cloud target: k-d tree plus per-point normals.
+/// A point-cloud target: k-d tree plus per-point normals. The points are stored in Morton order
+/// ([`prep::morton_order`]) for cache-friendly normal estimation and queries.
 pub struct CloudTarget {
     tree: KdTree,
     normals: Option<Vec<[f64; 3]>>,
+    /// `order[k]` = input index of stored point k.
+    order: Vec<usize>,
     extent: f64,
 }
 
@@ -68,7 +71,9 @@ impl CloudTarget {
                 points.len()
             )));
         }
-        let tree = KdTree::new(points)?;
+        let order = prep::morton_order(points);
+        let sorted: Vec<[f64; 3]> = order.iter().map(|&i| points[i]).collect();
+        let tree = KdTree::new(&sorted)?;
         let normals = match normals {
             Some(n) => {
                 if n.len() != points.len() {
@@ -79,7 +84,8 @@ impl CloudTarget {
                     )));
                 }
                 let mut out = Vec::with_capacity(n.len());
-                for (i, v) in n.iter().enumerate() {
+                for &i in &order {
+                    let v = &n[i];
                     let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                     if !(len.is_finite() && len > 0.0) {
                         return Err(Error::input(format!(
@@ -90,21 +96,32 @@ impl CloudTarget {
                 }
                 Some(out)
             }
-            None if estimate_normals_k > 0 => Some(prep::target_normals(points, estimate_normals_k)?),
+            None if estimate_normals_k > 0 => Some(prep::target_normals(&sorted, estimate_normals_k)?),
             None => None,
         };
         let extent = bbox_diagonal(points);
-        Ok(CloudTarget { tree, normals, extent })
+        Ok(CloudTarget { tree, normals, order, extent })
     }
 
-    /// The k-d tree over the target points.
-    pub fn tree(&self) -> &KdTree {
-        &self.tree
+    /// Number of target points.
+    pub fn len(&self) -> usize {
+        self.tree.len()
     }
 
-    /// The target normals, if any.
-    pub fn normals(&self) -> Option<&[[f64; 3]]> {
-        self.normals.as_deref()
+    /// Whether the target is empty (never: construction refuses fewer than 3 points).
+    pub fn is_empty(&self) -> bool {
+        self.tree.is_empty()
+    }
+
+    /// The target normals in the input order of the points, if any.
+    pub fn normals(&self) -> Option<Vec<[f64; 3]>> {
+        self.normals.as_ref().map(|n| {
+            let mut out = vec![[0.0; 3]; n.len()];
+            for (k, &i) in self.order.iter().enumerate() {
+                out[i] = n[k];
+            }
+            out
+        })
     }
 }
 

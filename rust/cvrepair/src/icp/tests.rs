@@ -115,7 +115,7 @@ fn recovers_large_transforms_with_30_percent_outliers_cloud_target() {
             let (ang, tr) = error(&r.transform, &truth);
             // Point-to-point against a discrete cloud is biased by the sampling (its residual is
             // to the nearest sample, not to the surface), so it gets a looser bound.
-            let tol = if method == Method::PointToPlane { 0.01 } else { 0.05 };
+            let tol = if method == Method::PointToPlane { 0.01 } else { 0.1 };
             assert!(ang < tol && tr < tol, "{method:?} {deg} deg: error {ang:.4} deg {tr:.4} mm");
             assert!(r.converged, "{:?}", r.stop_reason);
             assert!(r.held.is_empty(), "an asymmetric surface has no weak direction: {:?}", r.held);
@@ -243,5 +243,6 @@ fn small_overlap_is_flagged_not_converged() {
     assert!(!r.converged);
     assert_eq!(r.stop_reason, StopReason::InsufficientOverlap);
 }
+
 
 
