@@ -57,13 +57,8 @@ pub fn spacing(points: &[[f64; 3]]) -> Result<f64> {
     Ok(nn[mid])
 }
 
-/// A permutation that sorts `points` along a Morton (Z-order) curve of their bounding box.
-///
-/// Why: a k-d tree query touches the nodes near its point. Queries issued in spatial order hit
-/// nodes that are still in cache; in random order (a shuffled or uniformly sampled cloud) every
-/// query misses, which costs several times the search itself at a million points. Scans arrive in
-/// scan order and are already coherent; sorting makes every input behave like one.
-pub fn morton_order(points: &[[f64; 3]]) -> Vec<usize> {
+/// Axis-aligned bounds `(min, max)` of `points` (infinite for an empty slice).
+pub fn bounds(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in points {
@@ -72,6 +67,17 @@ pub fn morton_order(points: &[[f64; 3]]) -> Vec<usize> {
             hi[k] = hi[k].max(p[k]);
         }
     }
+    (lo, hi)
+}
+
+/// A permutation that sorts `points` along a Morton (Z-order) curve of their bounding box.
+///
+/// Why: a k-d tree query touches the nodes near its point. Queries issued in spatial order hit
+/// nodes that are still in cache; in random order (a shuffled or uniformly sampled cloud) every
+/// query misses, which costs several times the search itself at a million points. Scans arrive in
+/// scan order and are already coherent; sorting makes every input behave like one.
+pub fn morton_order(points: &[[f64; 3]]) -> Vec<usize> {
+    let (lo, hi) = bounds(points);
     let scale: Vec<f64> = (0..3).map(|k| if hi[k] > lo[k] { ((1u64 << 21) - 1) as f64 / (hi[k] - lo[k]) } else { 0.0 }).collect();
     // Spread the low 21 bits of v so that two zero bits separate each (bit interleaving).
     fn spread(mut v: u64) -> u64 {
