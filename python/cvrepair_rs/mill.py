@@ -100,7 +100,7 @@ class MillParams(BaseModel):
     stiffness_axial_n_mm: float = Field(0.0, ge=0, description="TCP stiffness along the tool axis, N/mm (0: derive from the paper's cut)")
     stiffness_lateral_n_mm: float = Field(0.0, ge=0, description="TCP stiffness normal to axis and feed, N/mm (0: derive from the paper's cut)")
     segment_length_mm: float = Field(2.0, gt=0, le=50, description="moves are split into segments this long; the deflection is solved per segment")
-    sweep_tolerance_mm: float = Field(0.005, gt=0, le=0.1, description="bound on the over-cut of ramps/turns in the swept volume")
+    sweep_tolerance_mm: float = Field(0.02, gt=0, le=0.1, description="bound on the over-cut of ramps/turns in the swept volume (never below the move's lowest tip)")
 
     @model_validator(mode="after")
     def _derive_missing_stiffness(self) -> MillParams:
@@ -265,19 +265,42 @@ class MillResult:
         return max(vals) if vals else 0.0
 
 
-def _segments(points: np.ndarray, axes: np.ndarray, seg_len: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Resample a polyline (and its axes) into pieces no longer than ``seg_len``."""
+def _segments(points: np.ndarray, axes: np.ndarray, seg_len: float, chord_tol: float = 0.01
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Re-segment a polyline (and its axes) into pieces about ``seg_len`` long: consecutive
+    points are merged while the piece stays within ``seg_len`` and every skipped point lies
+    within ``chord_tol`` of the chord (so arcs keep their shape), and long pieces are split."""
+    pts = np.asarray(points, dtype=np.float64)
+    keep = [0]
+    i, n = 0, len(pts)
+    while i < n - 1:
+        j = i + 1
+        while j + 1 < n:
+            cand = j + 1
+            chord = pts[cand] - pts[i]
+            length = float(np.linalg.norm(chord))
+            if length > seg_len:
+                break
+            mid = pts[i + 1:cand]
+            u = chord / max(length, 1e-12)
+            off = (mid - pts[i]) - np.outer((mid - pts[i]) @ u, u)
+            if np.any(np.einsum("ij,ij->i", off, off) > chord_tol * chord_tol):
+                break
+            j = cand
+        keep.append(j)
+        i = j
+    pts, axs = pts[keep], np.asarray(axes, dtype=np.float64)[keep]
     starts, ends, ax = [], [], []
-    for k in range(len(points) - 1):
-        a, b = points[k], points[k + 1]
-        n = max(1, int(math.ceil(np.linalg.norm(b - a) / seg_len)))
-        t = np.linspace(0.0, 1.0, n + 1)[:, None]
-        pts = a + t * (b - a)
-        axs = axes[k] + t * (axes[k + 1] - axes[k])
-        axs /= np.linalg.norm(axs, axis=1, keepdims=True)
-        starts.append(pts[:-1])
-        ends.append(pts[1:])
-        ax.append(0.5 * (axs[:-1] + axs[1:]))
+    for k in range(len(pts) - 1):
+        a, b = pts[k], pts[k + 1]
+        m = max(1, int(math.ceil(np.linalg.norm(b - a) / seg_len)))
+        t = np.linspace(0.0, 1.0, m + 1)[:, None]
+        seg = a + t * (b - a)
+        aa = axs[k] + t * (axs[k + 1] - axs[k])
+        aa /= np.linalg.norm(aa, axis=1, keepdims=True)
+        starts.append(seg[:-1])
+        ends.append(seg[1:])
+        ax.append(0.5 * (aa[:-1] + aa[1:]))
     if not starts:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
     s, e, a = np.vstack(starts), np.vstack(ends), np.vstack(ax)
@@ -300,9 +323,9 @@ def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native
     """Mill ``passes`` (robot frame) into ``stock`` (part frame) in place.
 
     Each pass's points go through the TRUE chain of ``truth`` to the part frame, are split into
-    segments of ``segment_length_mm``, and each segment is cut in order: its commanded chip is
-    measured on the current stock (``HeightField.engagement``), the compliance model gives the
-    deflection, and the deflected segment is what is removed. Non-cutting passes (``cutting``
+    segments of ``segment_length_mm``, and each segment is cut in order where the tool really
+    is: its chip is measured on the current stock (``HeightField.engagement``), the compliance
+    model gives the static deflection, and the deflected segment is what is removed. Non-cutting passes (``cutting``
     False, e.g. rapid moves) are skipped.
     """
     p = params or MillParams()
@@ -328,10 +351,10 @@ def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native
         s, e, a = _segments(pts, axs, p.segment_length_mm)
         n = len(s)
         rec = PassRecord(ps.layer, ps.line, ps.theta_rad, s, e, a, *(np.zeros(n) for _ in range(7)))
-        # The deflection of the previous segment predicts this one's: the chip is measured with
-        # the tool where it really is (commanded minus that deflection), then referred back to
-        # the commanded pose, so the groove the deflected tool already left behind is not
-        # mistaken for new chip.
+        # Each segment's chip is first measured where the tool would be under the previous
+        # segment's deflection, referred back to the commanded pose (plus that deflection) so the
+        # groove the deflected tool already left behind is not mistaken for new chip; the static
+        # equilibrium of that chip gives this segment's deflection, and the segment is cut there.
         shift = np.zeros(3)
         prev_da = prev_dl = 0.0
         for i in range(n):
@@ -360,8 +383,10 @@ def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native
                 lat /= max(np.linalg.norm(lat), 1e-12)
                 shift = shift - np.sign(centroid) * eq.deflection_lateral_mm * lat
             prev_da, prev_dl = eq.deflection_axial_mm, eq.deflection_lateral_mm
-            rec.removed_mm3 += stock.cut((s[i] + shift)[None, :], (e[i] + shift)[None, :], a[i][None, :],
-                                         cutter, tolerance_mm=p.sweep_tolerance_mm)
+            if not eng["rays_cut"] and not shift.any():
+                continue  # an air move: nothing where the tool is, nothing to remove
+            got = stock.cut_engaged(s[i] + shift, e[i] + shift, a[i], cutter, p.sweep_tolerance_mm)
+            rec.removed_mm3 += got["volume_mm3"]
             rec.depth_cmd_mm[i], rec.width_cmd_mm[i] = depth0, width0
             rec.depth_mm[i], rec.width_mm[i] = eq.a_p_mm, eq.a_e_mm
             rec.force_n[i] = eq.force_tangential_n
@@ -380,8 +405,8 @@ class LineCut:
     achieved_width_mm: float
     achieved_depth_mm: float
     force_n: float
-    profile_lateral_mm: list[float] = field(default_factory=list)  # groove section at mid-length
-    profile_depth_mm: list[float] = field(default_factory=list)
+    profile_lateral_mm: list[float] = field(default_factory=list, repr=False)  # groove section at mid-length
+    profile_depth_mm: list[float] = field(default_factory=list, repr=False)
 
 
 def measure_line_cut(before: np.ndarray, after: np.ndarray, stock: _native.HeightField, x_mm: float,

@@ -56,17 +56,24 @@ class LoopParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     tolerance_mm: float = Field(0.1, gt=0, le=5, description="stop when no measured excess above the nominal surface exceeds this, mm")
-    max_iterations: int = Field(5, ge=1, le=50, description="pass budget: mill/rescan iterations at most")
+    max_iterations: int = Field(8, ge=1, le=50, description="pass budget: mill/rescan iterations at most")
     stock_resolution_mm: float = Field(0.1, gt=0, le=0.1, description="pitch of the simulated stock's height field (arc at the largest radius, and axial), mm")
     prediction_resolution_mm: float = Field(0.25, gt=0, le=2, description="pitch of the loop's own model of the measured stock, mm")
     plan_grid_mm: float = Field(0.5, gt=0, le=5, description="pitch of the measured excess field handed to the planner, mm")
+    measure_cell_mm: float = Field(1.5, gt=0, le=10, description="cell of the rescan's per-cell medians (a few scanner points each), mm")
     rescan_mesh_step_mm: float = Field(0.3, gt=0, le=5, description="pitch of the stock mesh the simulated scanner rescans, mm")
     first_pass_offset_mm: float = Field(0.5, ge=0, le=5, description="the first milling iteration stops this far above nominal (uncertainty margin), mm")
-    finish_margin_mm: float = Field(0.04, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
+    finish_margin_mm: float = Field(0.01, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
     compensation: bool = Field(True, description="correct each pass's depth by the under-cut model fitted on the rescans")
-    compensation_gain: float = Field(0.9, gt=0, le=1, description="share of the predicted under-cut added to the command")
+    compensation_gain: float = Field(1.0, gt=0, le=1, description="share of the predicted under-cut added to the command")
+    compensation_safety: float = Field(2.0, ge=0, le=10, description="the compensation is held back by this many standard errors of the under-cut model's prediction")
     max_compensation_mm: float = Field(2.0, gt=0, le=10, description="largest depth correction applied to any pass, mm")
-    min_pass_cells: int = Field(20, ge=1, description="rescan points a pass must have shaped to enter the under-cut fit")
+    min_estimation_depth_mm: float = Field(0.15, ge=0, description="a cell enters the under-cut estimate only where the plan removes more than this (and 1.5 b + 0.05), mm")
+    segment_mm: float = Field(3.0, gt=0, le=50, description="passes are split into segments this long for prediction, estimation and compensation, mm")
+    min_layer_depth_mm: float = Field(0.25, ge=0, description="a roughing layer that would remove less than this is skipped for the next layer, mm")
+    estimation_band: float = Field(0.6, gt=0, le=1, description="estimate the under-cut only within this fraction of the cutter radius of each segment's centre line")
+    min_segment_points: int = Field(8, ge=1, description="rescan points a path segment must have shaped to enter the under-cut fit")
+    min_removed_fraction: float = Field(0.99, ge=0, le=1, description="also continue while the measured residual volume exceeds (1 - this) of the first inspection's")
 
 
 # ----------------------------------------------------------------------------- grids and fields
@@ -144,26 +151,85 @@ def _neighbourhood(a: np.ndarray, reducer: Callable[..., np.ndarray], k: int = 1
 
 
 def fill_gaps(a: np.ndarray, max_rounds: int = 50) -> np.ndarray:
-    """Fill NaN cells with the largest of their filled neighbours, round by round
-    (conservative for excess: a gap never hides material)."""
+    """Fill NaN cells with the median of their filled neighbours, round by round."""
     out = a.copy()
     for _ in range(max_rounds):
         holes = np.isnan(out)
         if not holes.any():
             return out
-        grown = _neighbourhood(out, np.nanmax)
+        grown = _neighbourhood(out, np.nanmedian)
         out = np.where(holes, grown, out)
     return np.where(np.isnan(out), 0.0, out)
 
 
-def measured_excess(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
-                    tolerance_mm: float) -> np.ndarray:
-    """Excess above nominal (mm, >= 0) per cell from a measured cloud: binned median, gaps
-    filled, 3 x 3 median smoothing, zero outside ``region`` and below half the tolerance."""
-    med = fill_gaps(binned_median(grid, points_P, deviation_mm))
-    smooth = _neighbourhood(med, np.nanmedian)
-    e = np.where(region, np.maximum(smooth, 0.0), 0.0)
-    return np.where(e > 0.5 * tolerance_mm, e, 0.0)
+@dataclass
+class MeasuredField:
+    """The measured excess above the CAD on a grid, and the noise it was judged against."""
+
+    excess: np.ndarray  # (n_phi, n_x) mm, >= 0, zero outside the region and below threshold
+    smoothed: np.ndarray  # (n_phi, n_x) mm, the smoothed deviation (signed, bias removed)
+    threshold_mm: float
+    noise_mm: float  # estimated standard deviation of one smoothed cell
+    bias_mm: float  # median deviation of the untouched surface around the region (removed)
+    residual_mm3: float  # signed volume of the smoothed deviation over the region, mm^3
+
+    @property
+    def max_excess_mm(self) -> float:
+        return float(self.excess.max()) if self.excess.size else 0.0
+
+
+def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
+    out = mask.copy()
+    for _ in range(k):
+        out = _neighbourhood(out.astype(float), np.max) > 0
+    return out
+
+
+def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
+                  cell_mm: float, tolerance_mm: float, smooth_cells: bool = True) -> MeasuredField:
+    """Excess above nominal (mm) on ``grid`` from a measured cloud.
+
+    Per-cell medians on a coarser measurement grid of ``cell_mm`` (several scanner points per
+    cell), gaps filled from neighbours, minus the median of the untouched surface in a ring
+    around ``region`` (so a small calibration or registration offset of the whole cloud does
+    not read as excess), a 3 x 3 mean, interpolated onto ``grid``; zero outside ``region`` and
+    below a threshold of three times the smoothed cells' noise (estimated from the medians'
+    scatter about the smoothed field), and at least a tenth of the tolerance. With
+    ``smooth_cells`` False the medians themselves are interpolated (sharper, noisier: the loop's
+    model of the stock for predicting chips)."""
+    x1 = grid.x0 + grid.dx * (grid.n_x - 1)
+    r_ref = float(np.median(np.hypot(points_P[:, 1], points_P[:, 2]))) if len(points_P) else 1.0
+    coarse = Grid.covering(grid.x0, x1, r_ref, cell_mm)
+    med = fill_gaps(binned_median(coarse, points_P, deviation_mm))
+    # The region on the coarse grid (nearest planning cell), and a ring of untouched surface.
+    jj = np.rint(coarse.phi / grid.dphi).astype(int) % grid.n_phi
+    ii = np.clip(np.rint((coarse.x - grid.x0) / grid.dx).astype(int), 0, grid.n_x - 1)
+    creg = region[np.ix_(jj, ii)]
+    ring = _dilate(creg, 4) & ~_dilate(creg, 1)
+    bias = float(np.median(med[ring])) if ring.any() else 0.0
+    med = med - bias
+    smooth = _neighbourhood(med, np.nanmean)
+    resid = med - smooth
+    noise = float(1.4826 * np.median(np.abs(resid - np.median(resid)))) / 3.0
+    # Bilinear interpolation from the coarse grid onto the planning grid (periodic in phi).
+    fj = grid.phi / coarse.dphi
+    j0 = np.floor(fj).astype(int) % coarse.n_phi
+    j1 = (j0 + 1) % coarse.n_phi
+    tj = (fj - np.floor(fj))[:, None]
+    fi = np.clip((grid.x - coarse.x0) / coarse.dx, 0, coarse.n_x - 1)
+    i0 = np.minimum(np.floor(fi).astype(int), coarse.n_x - 2)
+    ti = (fi - i0)[None, :]
+    sm = ((1 - tj) * ((1 - ti) * smooth[j0][:, i0] + ti * smooth[j0][:, i0 + 1])
+          + tj * ((1 - ti) * smooth[j1][:, i0] + ti * smooth[j1][:, i0 + 1]))
+    if not smooth_cells:
+        src = med
+        sm = ((1 - tj) * ((1 - ti) * src[j0][:, i0] + ti * src[j0][:, i0 + 1])
+              + tj * ((1 - ti) * src[j1][:, i0] + ti * src[j1][:, i0 + 1]))
+    thr = max(3.0 * noise, 0.1 * tolerance_mm)
+    e = np.where(region, np.maximum(sm, 0.0), 0.0)
+    cell_area = r_ref * grid.dphi * grid.dx
+    residual = float(np.where(region, sm, 0.0).sum() * cell_area)
+    return MeasuredField(np.where(e > thr, e, 0.0), sm, thr, noise, bias, residual)
 
 
 def region_from_defects(grid: Grid, defects: list[dict[str, Any]], margin_mm: float, radius_mm: float) -> np.ndarray:
@@ -284,79 +350,167 @@ class PlanOutcome:
 
 @dataclass
 class UndercutModel:
-    """``u = b + c * A``: the depth the robot falls short of a command, mm, for a pass of chip
-    section A (mm^2)."""
+    """``u = b + g (x - x_ref) + c A``: the depth (mm) the robot falls short of a command along
+    its tool axis, for a segment at part-frame axial position x (mm) cutting a chip section A
+    (mm^2). ``b`` is the systematic offset (eye-to-hand and stage errors along the tool axis),
+    ``g`` its drift along the part (a small rotation error of the eye-to-hand transform, since
+    every line is presented at the same place in the cell and runs along x), ``c`` the
+    compliance per mm^2 of chip."""
 
     b_mm: float = 0.0
+    g_per_mm: float = 0.0
     c_mm_per_mm2: float = 0.0
-    n_passes: int = 0
+    x_ref_mm: float = 0.0
+    n_samples: int = 0
     rms_mm: float = 0.0
 
-    def predict(self, chip_mm2: float) -> float:
-        return self.b_mm + self.c_mm_per_mm2 * chip_mm2
+    @property
+    def standard_error_mm(self) -> float:
+        """Standard error of the fitted level: the residual RMS over the square root of the
+        number of samples, at least 5 um (the scanner's calibration uncertainty)."""
+        return max(self.rms_mm / math.sqrt(max(self.n_samples, 1)), 0.005)
+
+    def predict(self, chip_mm2: Any, x_mm: Any) -> Any:
+        """Predicted under-cut (mm) at chip ``chip_mm2`` and axial position ``x_mm``."""
+        return self.b_mm + self.g_per_mm * (np.asarray(x_mm) - self.x_ref_mm) + self.c_mm_per_mm2 * np.asarray(chip_mm2)
 
 
-def fit_undercut(samples: list[tuple[float, float, int]], min_spread_mm2: float = 0.5) -> UndercutModel:
-    """Robust weighted least squares of ``u = b + c A`` over (A, u, n_points) samples: weights
-    sqrt(n), two Huber reweighting rounds; ``c`` held at 0 (and clipped at >= 0: a robot does not
-    cut deeper for a bigger chip) when the chips' spread is below ``min_spread_mm2``."""
+def fit_undercut(samples: list[tuple[float, float, float, int]], min_spread_mm2: float = 0.5,
+                 min_spread_x_mm: float = 10.0) -> UndercutModel:
+    """Robust weighted least squares of ``u = b + g (x - x_ref) + c A`` over (A, x, u, n_points)
+    samples: weights sqrt(n), Huber reweighting; ``c`` (``g``) is held at 0 when the chips (the
+    positions) spread too little to tell it apart from ``b``; ``c`` is never negative (a robot
+    does not cut deeper for a bigger chip)."""
     if not samples:
         return UndercutModel()
     A = np.array([s[0] for s in samples])
-    u = np.array([s[1] for s in samples])
-    w = np.sqrt(np.array([s[2] for s in samples], dtype=float))
-    use_c = float(A.max() - A.min()) >= min_spread_mm2 and len(samples) >= 3
-    X = np.c_[np.ones_like(A), A] if use_c else np.ones((len(A), 1))
-    coef = np.zeros(X.shape[1])
-    ww = w.copy()
-    for _ in range(3):
-        sw = np.sqrt(ww)
-        coef, *_ = np.linalg.lstsq(X * sw[:, None], u * sw, rcond=None)
-        res = u - X @ coef
-        s = 1.4826 * np.median(np.abs(res)) + 1e-6
-        k = 1.5 * s
-        ww = w * np.where(np.abs(res) <= k, 1.0, k / np.maximum(np.abs(res), 1e-12))
-    b, c = float(coef[0]), float(coef[1]) if use_c else 0.0
-    if c < 0.0:
-        c = 0.0
-        b = float(np.average(u, weights=w))
-    res = u - (b + c * A)
-    return UndercutModel(b, c, len(samples), float(np.sqrt(np.average(res**2, weights=w))))
+    x = np.array([s[1] for s in samples])
+    u = np.array([s[2] for s in samples])
+    w = np.sqrt(np.array([s[3] for s in samples], dtype=float))
+    x_ref = float(np.average(x, weights=w))
+    use_c = float(np.ptp(A)) >= min_spread_mm2 and len(samples) >= 4
+    use_g = float(np.ptp(x)) >= min_spread_x_mm and len(samples) >= 4
+
+    def solve(with_c: bool) -> tuple[np.ndarray, list[str]]:
+        cols, names = [np.ones_like(A)], ["b"]
+        if use_g:
+            cols.append(x - x_ref)
+            names.append("g")
+        if with_c:
+            cols.append(A)
+            names.append("c")
+        X = np.stack(cols, axis=1)
+        ww = w.copy()
+        coef = np.zeros(X.shape[1])
+        for _ in range(4):
+            sw = np.sqrt(ww)
+            coef, *_ = np.linalg.lstsq(X * sw[:, None], u * sw, rcond=None)
+            res = u - X @ coef
+            k = 1.5 * (1.4826 * np.median(np.abs(res)) + 1e-6)
+            ww = w * np.where(np.abs(res) <= k, 1.0, k / np.maximum(np.abs(res), 1e-12))
+        return coef, names
+
+    coef, names = solve(use_c)
+    vals = dict(zip(names, coef))
+    if vals.get("c", 0.0) < 0.0:
+        coef, names = solve(False)
+        vals = dict(zip(names, coef))
+    m = UndercutModel(float(vals["b"]), float(vals.get("g", 0.0)), float(vals.get("c", 0.0)), x_ref, len(samples))
+    res = u - m.predict(A, x)
+    m.rms_mm = float(np.sqrt(np.average(res**2, weights=w)))
+    return m
 
 
 # ----------------------------------------------------------------------------- prediction
 
 @dataclass
 class Prediction:
-    """The ideal cut of a plan into the loop's model of the measured stock."""
+    """The ideal cut of a plan into the loop's model of the measured stock. Segments are the
+    pieces between consecutive points of each pass, numbered in cutting order."""
 
     grid: Grid
     radii_after: np.ndarray  # (n_phi, n_x) predicted surface radius, mm
-    owner: np.ndarray  # (n_phi, n_x) index of the pass that shaped the cell last, -1 none
-    chip_mm2: np.ndarray  # (n_passes,) volume removed per unit cut length
-    removed_mm3: np.ndarray  # (n_passes,)
+    owner: np.ndarray  # (n_phi, n_x) global index of the segment that shaped the cell last, -1 none
+    depth: np.ndarray  # (n_phi, n_x) radial depth that segment removed there, mm
+    segment_pass: np.ndarray  # (n_segments,) pass index of each segment
+    chip_mm2: np.ndarray  # (n_segments,) removed volume / segment length, mm^2
+    segment_x_mm: np.ndarray  # (n_segments,) axial position of each segment's midpoint, mm
+    segment_start: np.ndarray  # (n_segments, 3) tool tip at the start, part frame, mm
+    segment_end: np.ndarray  # (n_segments, 3)
+    segment_axis: np.ndarray  # (n_segments, 3) unit tool axis
+    point_chip_mm2: list[np.ndarray]  # per pass, (n_points,) chip at each point (mean of its segments)
+    lift_mm: np.ndarray  # (n_segments,) the ordering lift each segment was cut with
+
+    def pass_of_cell(self) -> np.ndarray:
+        """Pass index that shaped each cell last (-1 none)."""
+        out = np.full(self.owner.shape, -1, dtype=np.int64)
+        m = self.owner >= 0
+        out[m] = self.segment_pass[self.owner[m]]
+        return out
+
+
+#: Chip-proportional lift of each segment in the prediction, mm per mm^2 of chip: a tiny
+#: stand-in for the robot's compliance, so that where two passes overlap the cell is credited to
+#: the one with the smaller chip, which really cuts deeper there (see :func:`predict_cut`).
+ORDERING_LIFT_MM_PER_MM2 = 0.004
 
 
 def predict_cut(grid: Grid, radii_before: np.ndarray, passes: list[LoopPass], cutter: Any,
-                min_depth_mm: float = 0.01) -> Prediction:
-    """Cut ``passes`` (part frame, rigid, exact) into a height field of ``radii_before`` on
-    ``grid``; record per cell the last pass that lowered it by more than ``min_depth_mm`` and
-    per pass the chip section (removed volume / cut length)."""
+                min_depth_mm: float = 0.001) -> Prediction:
+    """Cut ``passes`` (part frame, exact transforms) segment by segment into a height field of
+    ``radii_before`` on ``grid``: the predicted surface, the segment that lowered each cell last
+    (by more than ``min_depth_mm``) and by how much, and each segment's chip section (removed
+    volume per unit length, mm^2).
+
+    Each segment is lifted along its axis by :data:`ORDERING_LIFT_MM_PER_MM2` times the chip of
+    the segment before it (at most ~0.05 mm), as a compliant robot's would be: where a line with
+    a big chip and an overlapping line with a small one reach the same planned depth, the small
+    chip really cuts deeper, and the rescan there shows that line's under-cut, not the other's.
+    The lift is subtracted again in :attr:`Prediction.lift` bookkeeping (``radii_after`` is the
+    lifted surface; the loop adds the owner's lift back when it estimates the under-cut)."""
     hf = _native.HeightField.from_radii(grid.x0, grid.x0 + grid.dx * (grid.n_x - 1), np.ascontiguousarray(radii_before))
     owner = np.full(radii_before.shape, -1, dtype=np.int64)
-    chip = np.zeros(len(passes))
-    removed = np.zeros(len(passes))
+    depth = np.zeros(radii_before.shape)
+    seg_pass: list[int] = []
+    seg_x: list[float] = []
+    seg_lift: list[float] = []
+    seg_geom: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    chips: list[float] = []
+    point_chips: list[np.ndarray] = []
     prev = hf.radii
     for k, ps in enumerate(passes):
-        pts = np.ascontiguousarray(ps.points_P, dtype=np.float64)
-        ax = np.ascontiguousarray(np.broadcast_to(ps.axis_P, pts.shape), dtype=np.float64)
-        removed[k] = hf.cut(pts[:-1].copy(), pts[1:].copy(), ax[:-1].copy(), cutter)
-        now = hf.radii
-        owner[(prev - now) > min_depth_mm] = k
-        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-        chip[k] = removed[k] / length if length > 0 else 0.0
-        prev = now
-    return Prediction(grid, prev, owner, chip, removed)
+        pts = np.asarray(ps.points_P, dtype=np.float64)
+        ax = np.asarray(ps.axis_P, dtype=np.float64)
+        ax = ax / np.linalg.norm(ax)
+        c_seg = np.zeros(max(len(pts) - 1, 0))
+        last_chip = 0.0
+        for i in range(len(pts) - 1):
+            lift = min(ORDERING_LIFT_MM_PER_MM2 * last_chip, 0.05)
+            shift = -ax * lift
+            eng = hf.cut_engaged(pts[i] + shift, pts[i + 1] + shift, ax, cutter, 0.02)
+            length = float(np.linalg.norm(pts[i + 1] - pts[i]))
+            c_seg[i] = eng["volume_mm3"] / length if length > 1e-9 else 0.0
+            last_chip = c_seg[i]
+            if eng["rays_cut"]:
+                now = hf.radii
+                lowered = (prev - now) > min_depth_mm
+                owner[lowered] = len(chips)
+                depth[lowered] = (radii_before - now)[lowered]
+                prev = now
+            seg_pass.append(k)
+            chips.append(float(c_seg[i]))
+            seg_x.append(0.5 * float(pts[i, 0] + pts[i + 1, 0]))
+            seg_lift.append(lift)
+            seg_geom.append((pts[i], pts[i + 1], ax))
+        pc = np.zeros(len(pts))
+        if len(c_seg):
+            pc[:-1] += c_seg
+            pc[1:] += c_seg
+            pc[1:-1] *= 0.5
+        point_chips.append(pc)
+    geom = np.array([np.concatenate(g) for g in seg_geom]).reshape(-1, 9)
+    return Prediction(grid, prev, owner, depth, np.asarray(seg_pass, dtype=np.int64), np.asarray(chips),
+                      np.asarray(seg_x), geom[:, 0:3], geom[:, 3:6], geom[:, 6:9], point_chips, np.asarray(seg_lift))
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -370,14 +524,22 @@ class IterationRecord:
     measured_max_excess_mm: float
     measured_excess_mm3: float
     n_passes: int = 0
+    layer: int | None = None  # the plan's layer cut in this iteration
+    finishing: bool | None = None  # whether that layer is the finishing pass
     target_offset_mm: float | None = None
     cycle_time_s: float = 0.0
     removed_mm3: float = 0.0
     undercut_b_mm: float | None = None
     undercut_c_mm_per_mm2: float | None = None
+    undercut_g_per_mm: float | None = None
+    undercut_rms_mm: float | None = None
     compensation_mm: list[float] = field(default_factory=list)
     pass_undercut_mm: list[dict[str, float]] = field(default_factory=list)
     prediction_rms_mm: float | None = None  # rescan vs predicted surface over the cut cells
+    measurement_noise_mm: float | None = None  # std of one smoothed cell of the measured field
+    measurement_threshold_mm: float | None = None
+    measured_residual_mm3: float | None = None  # signed volume of the measured deviation over the region
+    measurement_bias_mm: float | None = None
     true_max_excess_mm: float | None = None
     true_max_gouge_mm: float | None = None
     true_remaining_excess_mm3: float | None = None
@@ -401,14 +563,16 @@ class LoopResult:
     last_rescan_deviation: np.ndarray | None = None
     pass_records: list[Any] = field(default_factory=list)
     first_passes: list[LoopPass] = field(default_factory=list)
+    samples: list[tuple[float, float, float, int, int]] = field(default_factory=list)  # (A, x, u, n, iteration)
 
     def to_json(self) -> dict[str, Any]:
         return {
             "converged": self.converged,
             "reason": self.reason,
             "iterations": [it.to_json() for it in self.iterations],
-            "undercut_model": {"b_mm": self.undercut.b_mm, "c_mm_per_mm2": self.undercut.c_mm_per_mm2,
-                               "n_passes": self.undercut.n_passes, "rms_mm": self.undercut.rms_mm},
+            "undercut_model": {"b_mm": self.undercut.b_mm, "g_per_mm": self.undercut.g_per_mm,
+                               "c_mm_per_mm2": self.undercut.c_mm_per_mm2, "x_ref_mm": self.undercut.x_ref_mm,
+                               "n_samples": self.undercut.n_samples, "rms_mm": self.undercut.rms_mm},
             "cycle_time_s": float(sum(it.cycle_time_s for it in self.iterations)),
         }
 
@@ -419,11 +583,35 @@ Mill = Callable[[list[LoopPass], Any], list[Any]]
 Rescan = Callable[[], Any]
 
 
-def _shift_pass(ps: LoopPass, depth_mm: float) -> LoopPass:
-    """The pass commanded ``depth_mm`` deeper along its robot-frame tool axis."""
+def _shift_pass(ps: LoopPass, depth_mm: np.ndarray) -> LoopPass:
+    """The pass commanded ``depth_mm`` (per point) deeper along its robot-frame tool axis."""
     axes = ps.axes_R / np.linalg.norm(ps.axes_R, axis=1, keepdims=True)
     return LoopPass(ps.layer, ps.line, ps.finishing, ps.theta_rad, ps.points_P, ps.axis_P,
-                    ps.points_R + depth_mm * axes, ps.axes_R, ps.feed_mm_min, ps.spindle_rpm)
+                    ps.points_R + np.asarray(depth_mm)[:, None] * axes, ps.axes_R, ps.feed_mm_min, ps.spindle_rpm)
+
+
+def densify(ps: LoopPass, max_len_mm: float) -> LoopPass:
+    """The same pass with points inserted so no segment is longer than ``max_len_mm`` (linear in
+    both frames: the part-to-robot map is rigid, so it commutes with the interpolation)."""
+    pts = np.asarray(ps.points_P, dtype=np.float64)
+    n_sub = np.maximum(1, np.ceil(np.linalg.norm(np.diff(pts, axis=0), axis=1) / max_len_mm).astype(int))
+    if np.all(n_sub == 1):
+        return ps
+
+    def interp(a: np.ndarray | None) -> np.ndarray | None:
+        if a is None:
+            return None
+        a = np.asarray(a, dtype=np.float64)
+        out = [a[:1]]
+        for k, m in enumerate(n_sub):
+            t = (np.arange(1, m + 1) / m).reshape((-1,) + (1,) * (a.ndim - 1))
+            out.append(a[k] + t * (a[k + 1] - a[k]))
+        return np.concatenate(out)
+
+    axes = interp(ps.axes_R)
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    return LoopPass(ps.layer, ps.line, ps.finishing, ps.theta_rad, interp(pts), ps.axis_P, interp(ps.points_R), axes,
+                    interp(ps.feed_mm_min), ps.spindle_rpm)
 
 
 def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, nominal: Callable[[Grid], np.ndarray],
@@ -448,16 +636,19 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
     pgrid = Grid.covering(x_range[0], x_range[1], r_max, p.prediction_resolution_mm)
     nom, reg = nominal(grid), region(grid)
     pnom = nominal(pgrid)
-    samples: list[tuple[float, float, int]] = []
+    samples: list[tuple[float, float, float, int]] = []
+    sample_iter: list[int] = []
     model = UndercutModel()
     records: list[IterationRecord] = []
     prediction: Prediction | None = None
     last_passes: list[LoopPass] = []
-    last_comp: list[float] = []
+    last_seg_comp = np.zeros(0)
     all_pass_records: list[Any] = []
     first_passes: list[LoopPass] = []
     converged, reason = False, "pass budget spent"
     pts = dev = None
+    initial_residual = 1e-9
+    cutter_radius = 0.0
     for it in range(p.max_iterations + 1):
         t0 = time.perf_counter()
         if it == 0 and first_measurement is not None:
@@ -465,32 +656,66 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
         else:
             say(f"iteration {it}: rescan and identify")
             pts, dev = measure(rescan())
-        excess = measured_excess(grid, pts, dev, reg, p.tolerance_mm)
+        field_m = measure_field(grid, pts, dev, reg, p.measure_cell_mm, p.tolerance_mm)
+        excess = field_m.excess
         area = (nom + 0.5 * excess) * grid.dphi * grid.dx
-        rec = IterationRecord(it, float(excess.max()), float((excess * area).sum()))
-        # Estimate the previous passes' under-cut against their prediction.
+        rec = IterationRecord(it, field_m.max_excess_mm, float((excess * area).sum()))
+        rec.measurement_noise_mm, rec.measurement_threshold_mm = field_m.noise_mm, field_m.threshold_mm
+        rec.measured_residual_mm3, rec.measurement_bias_mm = field_m.residual_mm3, field_m.bias_mm
+        if it == 0:
+            initial_residual = max(field_m.residual_mm3, 1e-9)
+        # Estimate the previous plan's under-cut against its prediction, segment by segment:
+        # the rescanned minus predicted radius over the cells each segment shaped last, plus
+        # the compensation that segment was given.
         if prediction is not None:
             j, i, ok = pgrid.cells_of(pts)
             r_meas = pnom[j, i] + dev
             diff = r_meas - prediction.radii_after[j, i]
-            own = prediction.owner[j, i]
-            cut_mask = ok & (own >= 0)
+            own = np.where(ok, prediction.owner[j, i], -1)
+            cut_mask = own >= 0
             rec.prediction_rms_mm = float(np.sqrt(np.mean(diff[cut_mask] ** 2))) if cut_mask.any() else None
-            for k, ps in enumerate(last_passes):
-                sel = cut_mask & (own == k)
-                if sel.sum() >= p.min_pass_cells:
-                    u = float(np.median(diff[sel])) + last_comp[k]
-                    samples.append((float(prediction.chip_mm2[k]), u, int(sel.sum())))
-                    rec.pass_undercut_mm.append({"layer": ps.layer, "line": ps.line, "chip_mm2": float(prediction.chip_mm2[k]),
-                                                 "undercut_mm": u, "n_points": int(sel.sum())})
+            # Only where the plan meant to remove clearly more than the robot is expected to fall
+            # short by: where the tool really missed the stock, the rescan shows the stock, not
+            # the tool, and the under-cut would read too small.
+            min_depth = max(p.min_estimation_depth_mm, 1.5 * max(model.b_mm, 0.0) + 0.05)
+            cut_mask &= prediction.depth[j, i] > min_depth
+            # ... and only under the middle of the flat of the cutter, where a sideways shift of
+            # the tool (its lateral deflection, a lateral eye-to-hand error) changes nothing.
+            sid_all = np.where(cut_mask, own, 0)
+            a0, a1, ax = (prediction.segment_start[sid_all], prediction.segment_end[sid_all],
+                          prediction.segment_axis[sid_all])
+            feed = a1 - a0
+            lat = np.cross(ax, feed)
+            lat /= np.maximum(np.linalg.norm(lat, axis=1, keepdims=True), 1e-12)
+            lateral = np.abs(np.einsum("ij,ij->i", pts - a0, lat))
+            cut_mask &= lateral <= p.estimation_band * cutter_radius
+            order = np.argsort(own[cut_mask], kind="stable")
+            seg_ids, starts, counts = np.unique(own[cut_mask][order], return_index=True, return_counts=True)
+            dsorted = diff[cut_mask][order]
+            per_pass: dict[int, list[float]] = {}
+            for sid, st, cnt in zip(seg_ids, starts, counts):
+                if cnt < p.min_segment_points:
+                    continue
+                u = float(np.median(dsorted[st:st + cnt])) + float(last_seg_comp[sid]) + float(prediction.lift_mm[sid])
+                samples.append((float(prediction.chip_mm2[sid]), float(prediction.segment_x_mm[sid]), u, int(cnt)))
+                sample_iter.append(it)
+                per_pass.setdefault(int(prediction.segment_pass[sid]), []).append(u)
+            for k, us in sorted(per_pass.items()):
+                ps = last_passes[k]
+                rec.pass_undercut_mm.append({"layer": ps.layer, "line": ps.line, "finishing": ps.finishing,
+                                             "undercut_mm": float(np.median(us)), "n_segments": len(us)})
             model = fit_undercut(samples)
             rec.undercut_b_mm, rec.undercut_c_mm_per_mm2 = model.b_mm, model.c_mm_per_mm2
+            rec.undercut_g_per_mm, rec.undercut_rms_mm = model.g_per_mm, model.rms_mm
         if truth is not None:
             for k, v in truth.figures().items():
                 setattr(rec, k, v)
         records.append(rec)
-        if rec.measured_max_excess_mm <= p.tolerance_mm and it > 0:
-            converged, reason = True, f"measured excess {rec.measured_max_excess_mm:.3f} mm <= tolerance {p.tolerance_mm} mm"
+        residual_ok = field_m.residual_mm3 <= (1.0 - p.min_removed_fraction) * initial_residual
+        if rec.measured_max_excess_mm <= p.tolerance_mm and residual_ok and it > 0:
+            converged, reason = True, (f"measured excess {rec.measured_max_excess_mm:.3f} mm <= tolerance {p.tolerance_mm} mm, "
+                                       f"residual {field_m.residual_mm3:.1f} mm^3 <= {100 * (1 - p.min_removed_fraction):.0f} % "
+                                       f"of the first inspection's {initial_residual:.1f} mm^3")
             rec.wall_time_s = time.perf_counter() - t0
             break
         if rec.measured_max_excess_mm <= 0.5 * p.tolerance_mm and it == 0:
@@ -507,37 +732,69 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
             offset = p.finish_margin_mm
             rec.target_offset_mm = offset
             target_excess = np.maximum(excess - offset, 0.0)
+        if not (target_excess > 0).any():
+            # Every cell is below the noise threshold but together they still hold too much:
+            # a skim pass over the region where the smoothed field is above the target.
+            target_excess = np.where(reg, np.maximum(field_m.smoothed - offset, 0.0), 0.0)
         say(f"iteration {it + 1}: plan (target nominal + {offset:.3f} mm)")
         outcome = planner(grid, nom + offset, target_excess)
+        cutter_radius = float(outcome.cutter.radius_mm)
         if not outcome.passes:
             reason = "the planner found nothing to cut"
             break
+        # Layer by layer, as the paper mills: only the plan's first layer is cut before the next
+        # rescan, so every pass meets the stock that was measured (its chip is predictable and
+        # its under-cut observable) and the next layer is planned on what is really there.
+        layers = sorted({ps.layer for ps in outcome.passes})
         # The loop's own model of the measured stock, on the finer prediction grid.
-        pex = measured_excess(pgrid, pts, dev, region(pgrid), p.tolerance_mm)
-        prediction = predict_cut(pgrid, pnom + pex, outcome.passes, outcome.cutter)
-        comp = []
+        pex = measure_field(pgrid, pts, dev, region(pgrid), p.measure_cell_mm, p.tolerance_mm, smooth_cells=False).excess
+        layer0 = layers[0]
+        passes = [densify(ps, p.segment_mm) for ps in outcome.passes if ps.layer == layer0]
+        prediction = predict_cut(pgrid, pnom + pex, passes, outcome.cutter)
+        if len(layers) > 1 and float(prediction.depth.max(initial=0.0)) < p.min_layer_depth_mm:
+            # A roughing layer that would only skim what the last one under-cut: go on to the
+            # next layer (the finishing pass takes it in its stride).
+            layer0 = layers[1]
+            passes = [densify(ps, p.segment_mm) for ps in outcome.passes if ps.layer == layer0]
+            prediction = predict_cut(pgrid, pnom + pex, passes, outcome.cutter)
+        length_all = sum(float(np.linalg.norm(np.diff(ps.points_P, axis=0), axis=1).sum()) for ps in outcome.passes)
+        length_cut = sum(float(np.linalg.norm(np.diff(ps.points_P, axis=0), axis=1).sum()) for ps in passes)
+        cycle_time = float(outcome.cycle_time_s) * (length_cut / length_all if length_all > 0 else 1.0)
+        # Compensation per point from the under-cut model at the chip the prediction expects
+        # there (so a line that meets more material where the last one under-cut is pushed
+        # deeper there), clamped to [0, max_compensation_mm].
+        comp_pts: list[np.ndarray] = []
         commanded = []
-        for k, ps in enumerate(outcome.passes):
-            c = 0.0
+        for k, ps in enumerate(passes):
+            c = np.zeros(len(ps.points_R))
             if p.compensation and samples:
-                c = float(np.clip(p.compensation_gain * model.predict(float(prediction.chip_mm2[k])), 0.0, p.max_compensation_mm))
-            comp.append(c)
-            commanded.append(_shift_pass(ps, c) if c > 0 else ps)
+                # Held back by the model's own scatter: a compensation that is too small leaves
+                # material for the next rescan to see; one that is too large gouges.
+                u_pred = model.predict(prediction.point_chip_mm2[k], np.asarray(ps.points_P)[:, 0])
+                c = np.clip(p.compensation_gain * u_pred - p.compensation_safety * model.standard_error_mm,
+                            0.0, p.max_compensation_mm)
+            comp_pts.append(c)
+            commanded.append(_shift_pass(ps, c) if c.any() else ps)
+        seg_comp = np.concatenate([0.5 * (c[:-1] + c[1:]) for c in comp_pts]) if comp_pts else np.zeros(0)
+        comp = [float(c.mean()) if c.size else 0.0 for c in comp_pts]
         say(f"iteration {it + 1}: mill {len(commanded)} passes")
         pass_recs = mill(commanded, outcome.cutter)
         all_pass_records.append(pass_recs)
         rec.n_passes = len(commanded)
-        rec.cycle_time_s = float(outcome.cycle_time_s)
+        rec.cycle_time_s = cycle_time
+        rec.layer = int(layer0)
+        rec.finishing = bool(all(ps.finishing for ps in passes))
         rec.removed_mm3 = float(sum(getattr(r, "removed_mm3", 0.0) for r in pass_recs))
         rec.compensation_mm = comp
-        last_passes, last_comp = outcome.passes, comp
+        last_passes, last_seg_comp = passes, seg_comp
         if not first_passes:
-            first_passes = list(outcome.passes)
+            first_passes = list(passes)
         rec.wall_time_s = time.perf_counter() - t0
-    return LoopResult(records, converged, reason, model, prediction, pts, dev, all_pass_records, first_passes)
+    return LoopResult(records, converged, reason, model, prediction, pts, dev, all_pass_records, first_passes,
+                      [(*smp, it_of) for smp, it_of in zip(samples, sample_iter)])
 
 
 __all__ = ["LoopParams", "Grid", "StockTruth", "LoopPass", "PlanOutcome", "UndercutModel", "Prediction",
-           "IterationRecord", "LoopResult", "run_loop", "predict_cut", "fit_undercut", "measured_excess",
+           "IterationRecord", "LoopResult", "run_loop", "predict_cut", "fit_undercut", "measure_field", "MeasuredField",
            "binned_median", "fill_gaps", "region_from_defects"]
 

@@ -95,6 +95,22 @@ fn vec3(a: &PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<[f64; 3]> {
     Ok([view[0], view[1], view[2]])
 }
 
+fn one_move(start: &PyReadonlyArray1<'_, f64>, end: &PyReadonlyArray1<'_, f64>, axis: &PyReadonlyArray1<'_, f64>) -> PyResult<Move> {
+    let a = vec3(axis, "axis")?;
+    Ok(Move { start: vec3(start, "start")?, end: vec3(end, "end")?, axis_start: a, axis_end: a })
+}
+
+fn engagement_dict<'py>(py: Python<'py>, e: &cvrepair::dexel::Engagement) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("volume_mm3", e.volume_mm3)?;
+    d.set_item("depth_max_mm", e.depth_max_mm)?;
+    d.set_item("lateral_min_mm", e.lateral_min_mm)?;
+    d.set_item("lateral_max_mm", e.lateral_max_mm)?;
+    d.set_item("lateral_centroid_mm", e.lateral_centroid_mm)?;
+    d.set_item("rays_cut", e.rays_cut)?;
+    Ok(d)
+}
+
 #[pymethods]
 impl PyHeightField {
     /// A stock of constant radius `radius_mm` over `[x_min_mm, x_max_mm]` on n_theta x n_x rays.
@@ -191,7 +207,7 @@ impl PyHeightField {
     /// each (N, 3), with unit tool axes (+z_F, holder -> tip) `axes_start` and optionally
     /// `axes_end` (default: the same). Moves of one call are resolved together. Returns the
     /// volume removed, mm^3. `tolerance_mm` bounds the over-cut on ramps and axis turns.
-    #[pyo3(signature = (starts, ends, axes_start, cutter, axes_end=None, tolerance_mm=0.005))]
+    #[pyo3(signature = (starts, ends, axes_start, cutter, axes_end=None, tolerance_mm=0.02))]
     fn cut(
         &mut self,
         py: Python<'_>,
@@ -211,7 +227,7 @@ impl PyHeightField {
     /// What one straight move (tip `start` -> `end`, mm, unit axis `axis`) would remove, without
     /// removing it. Returns a dict: `volume_mm3`, `depth_max_mm`, `lateral_min_mm`,
     /// `lateral_max_mm`, `lateral_centroid_mm` (lateral unit vector = axis x feed), `rays_cut`.
-    #[pyo3(signature = (start, end, axis, cutter, tolerance_mm=0.005))]
+    #[pyo3(signature = (start, end, axis, cutter, tolerance_mm=0.02))]
     fn engagement<'py>(
         &self,
         py: Python<'py>,
@@ -221,19 +237,30 @@ impl PyHeightField {
         cutter: PyRef<'_, PyCutter>,
         tolerance_mm: f64,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let a = vec3(&axis, "axis")?;
-        let mv = Move { start: vec3(&start, "start")?, end: vec3(&end, "end")?, axis_start: a, axis_end: a };
+        let mv = one_move(&start, &end, &axis)?;
         let c = cutter.inner;
         let f = &self.inner;
         let e = run_detached(py, "HeightField.engagement", move || f.engagement(&mv, &c, tolerance_mm))?;
-        let d = PyDict::new(py);
-        d.set_item("volume_mm3", e.volume_mm3)?;
-        d.set_item("depth_max_mm", e.depth_max_mm)?;
-        d.set_item("lateral_min_mm", e.lateral_min_mm)?;
-        d.set_item("lateral_max_mm", e.lateral_max_mm)?;
-        d.set_item("lateral_centroid_mm", e.lateral_centroid_mm)?;
-        d.set_item("rays_cut", e.rays_cut)?;
-        Ok(d)
+        engagement_dict(py, &e)
+    }
+
+    /// Cut one straight move and return the chip it removed (the same dict as `engagement`
+    /// would have returned before the cut).
+    #[pyo3(signature = (start, end, axis, cutter, tolerance_mm=0.02))]
+    fn cut_engaged<'py>(
+        &mut self,
+        py: Python<'py>,
+        start: PyReadonlyArray1<'_, f64>,
+        end: PyReadonlyArray1<'_, f64>,
+        axis: PyReadonlyArray1<'_, f64>,
+        cutter: PyRef<'_, PyCutter>,
+        tolerance_mm: f64,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mv = one_move(&start, &end, &axis)?;
+        let c = cutter.inner;
+        let f = &mut self.inner;
+        let e = run_detached(py, "HeightField.cut_engaged", move || f.cut_engaged(&mv, &c, tolerance_mm))?;
+        engagement_dict(py, &e)
     }
 
     /// The outer surface as a closed, outward-oriented mesh (part frame, mm): every

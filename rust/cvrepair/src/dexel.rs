@@ -26,11 +26,15 @@
 //! with the segment. When the move is normal to the axis (the usual case: a line along the part,
 //! or a step between lines) the flat end mill's swept volume is exactly the prism
 //! `0 <= u <= L` over the 2-D stadium `dist(q, [0, B - A]) <= R`; the ball's sphere sweeps
-//! exactly the capsule about the segment of centres for any move. Each radial ray meets these
-//! convex bodies in one interval, computed in closed form (slabs and quadratics). A move along the
-//! axis (a plunge) is exact too (the prism is lengthened). A move with both components (a ramp),
-//! or one whose axis turns, is split into pieces; each piece's prism is lengthened by the piece's
-//! axial travel, a superset of the true sweep that over-cuts by at most `tolerance_mm`.
+//! exactly the capsule about the segment of centres for any move. A move along the axis (a
+//! plunge) lengthens the prism. A move with both components (a ramp) sweeps the convex set
+//! `{p : exists t in [0, 1], t du <= u(p) <= t du + L, |q(p) - t dq| <= R}`; a ray meets it where
+//! the convex region of `(s, t)` (four half-planes and one ellipse) is not empty, and the ends of
+//! that interval are found among the region's candidate extreme points (polygon vertices, edge
+//! and ellipse crossings, the ellipse's own extremes). Each radial ray meets every such convex
+//! body in one interval, computed in closed form. Only a move whose tool axis turns is split into
+//! pieces of a fixed axis, so that no point of the tool moves more than `tolerance_mm` off the
+//! true sweep.
 //!
 //! # Height-field semantics
 //! A height field keeps one interval of material per ray. A cut removes `[a, b]` from the ray
@@ -175,6 +179,10 @@ enum Piece {
     /// `u = (p - origin) . a_up`, `q` the part of `p - origin` normal to `a_up`, and `d` normal
     /// to `a_up`.
     Prism { origin: V3, a_up: V3, d: V3, u_lo: f64, u_hi: f64, radius: f64 },
+    /// The exact sweep of the cylinder `u_lo <= u <= u_hi`, `|q| <= radius` (coordinates of
+    /// `Prism`) along a move with lateral part `dq` (normal to `a_up`) and axial part `du`:
+    /// the union over `t in [0, 1]` of the cylinder shifted by `t (dq + du a_up)` (a ramp).
+    Sweep { origin: V3, a_up: V3, dq: V3, du: f64, u_lo: f64, u_hi: f64, radius: f64 },
     /// Capsule: points within `radius` of the segment `[c0, c1]`.
     Capsule { c0: V3, c1: V3, radius: f64 },
 }
@@ -250,6 +258,88 @@ fn stadium_interval(q0: V3, qw: V3, d: V3, r: f64, planar_up: Option<V3>) -> Opt
     out
 }
 
+/// Interval of `s` over the convex set of `(s, t)`, `t in [0, 1]`, with
+/// `t du + u_lo <= u0 + s uw <= t du + u_hi` and `|c + s b - t e| <= r` (`c`, `b`, `e` normal to
+/// the axis): the ray `o + s w` inside the sweep of a cylinder along a ramp. The extremes of a
+/// convex set of the plane lie at a vertex of the linear constraints' polygon, where a polygon
+/// edge meets the ellipse `|c + s b - t e| = r`, or at the ellipse's own extreme in s; every
+/// candidate is tested against all constraints.
+#[allow(clippy::too_many_arguments)]
+fn sweep_interval(u0: f64, uw: f64, c: V3, b: V3, e: V3, du: f64, u_lo: f64, u_hi: f64, r: f64) -> Option<(f64, f64)> {
+    // Half-planes alpha s + beta t <= gamma.
+    let hp = [(0.0, -1.0, 0.0), (0.0, 1.0, 1.0), (-uw, du, u0 - u_lo), (uw, -du, u_hi - u0)];
+    // Q(s, t) = A s^2 + 2 B s t + C t^2 + 2 D s + 2 E t + F.
+    let (qa, qb, qc) = (dot(b, b), -dot(b, e), dot(e, e));
+    let (qd, qe, qf) = (dot(c, b), -dot(c, e), dot(c, c) - r * r);
+    let q = |s: f64, t: f64| qa * s * s + 2.0 * qb * s * t + qc * t * t + 2.0 * qd * s + 2.0 * qe * t + qf;
+    let scale = 1.0 + u0.abs() + u_hi.abs() + u_lo.abs() + du.abs() + r;
+    let tol = 1e-9 * scale;
+    let inside = |s: f64, t: f64| hp.iter().all(|&(a, bb, g)| a * s + bb * t <= g + tol) && q(s, t) <= tol * r.max(1.0) * 4.0;
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    let mut take = |s: f64, t: f64| {
+        if s.is_finite() && t.is_finite() && inside(s, t) {
+            lo = lo.min(s);
+            hi = hi.max(s);
+        }
+    };
+    // 1. Vertices of the polygon.
+    for i in 0..4 {
+        for j in (i + 1)..4 {
+            let (a1, b1, g1) = hp[i];
+            let (a2, b2, g2) = hp[j];
+            let det = a1 * b2 - a2 * b1;
+            if det.abs() > 1e-14 {
+                take((g1 * b2 - g2 * b1) / det, (a1 * g2 - a2 * g1) / det);
+            }
+        }
+    }
+    // 2. Polygon edges against the ellipse: parametrise each boundary line and solve Q = 0.
+    for &(a, bb, g) in &hp {
+        let (p0, dir) = if bb.abs() >= a.abs() {
+            if bb.abs() < 1e-300 {
+                continue;
+            }
+            ((0.0, g / bb), (1.0, -a / bb))
+        } else {
+            ((g / a, 0.0), (-bb / a, 1.0))
+        };
+        // Q(p0 + l dir) = k2 l^2 + 2 k1 l + k0
+        let (s0, t0, ds, dt) = (p0.0, p0.1, dir.0, dir.1);
+        let k2 = qa * ds * ds + 2.0 * qb * ds * dt + qc * dt * dt;
+        let k1 = qa * s0 * ds + qb * (s0 * dt + t0 * ds) + qc * t0 * dt + qd * ds + qe * dt;
+        let k0 = q(s0, t0);
+        if k2.abs() > 1e-300 {
+            let disc = k1 * k1 - k2 * k0;
+            if disc >= 0.0 {
+                let sq = disc.sqrt();
+                for l in [(-k1 - sq) / k2, (-k1 + sq) / k2] {
+                    take(s0 + l * ds, t0 + l * dt);
+                }
+            }
+        } else if k1.abs() > 1e-300 {
+            let l = -k0 / (2.0 * k1);
+            take(s0 + l * ds, t0 + l * dt);
+        }
+    }
+    // 3. The ellipse's own extremes in s: dQ/dt = 0 gives t = -(B s + E) / C.
+    if qc > 1e-300 {
+        let m2 = qa - qb * qb / qc;
+        let m1 = qd - qb * qe / qc;
+        let m0 = qf - qe * qe / qc;
+        if m2 > 1e-300 {
+            let disc = m1 * m1 - m2 * m0;
+            if disc >= 0.0 {
+                let sq = disc.sqrt();
+                for sv in [(-m1 - sq) / m2, (-m1 + sq) / m2] {
+                    take(sv, -(qb * sv + qe) / qc);
+                }
+            }
+        }
+    }
+    (lo <= hi).then_some((lo, hi))
+}
+
 impl Piece {
     /// Interval `(s0, s1)` of the ray `o + s w` inside this piece, if any.
     #[inline]
@@ -263,6 +353,10 @@ impl Piece {
                 intersect(iu, ist)
             }
             Piece::Capsule { c0, c1, radius } => stadium_interval(sub(o, c0), w, sub(c1, c0), radius, None),
+            Piece::Sweep { origin, a_up, dq, du, u_lo, u_hi, radius } => {
+                let rel = sub(o, origin);
+                sweep_interval(dot(rel, a_up), dot(w, a_up), reject(rel, a_up), reject(w, a_up), dq, du, u_lo, u_hi, radius)
+            }
         }
     }
 
@@ -283,6 +377,10 @@ impl Piece {
                     }
                 }
                 (lo, hi)
+            }
+            Piece::Sweep { origin, a_up, dq, du, u_lo, u_hi, radius } => {
+                let end = add(origin, add(dq, scale(a_up, du)));
+                Piece::Prism { origin, a_up, d: sub(end, origin), u_lo, u_hi, radius }.aabb()
             }
             Piece::Capsule { c0, c1, radius } => {
                 let mut lo = [0.0; 3];
@@ -319,14 +417,9 @@ fn move_pieces(mv: &Move, cutter: &Cutter, tol: f64, out: &mut Vec<Piece>) -> Re
     let n_turn = if turn > 1e-12 { ((turn * reach) / tol).ceil() as usize } else { 1 };
     let d_total = sub(mv.end, mv.start);
     // Axial travel of the whole move, measured on the mean axis, bounds every piece's axial part.
-    let mean_axis = unit(add(a0, a1), "mean tool axis")
+    unit(add(a0, a1), "mean tool axis")
         .map_err(|_| Error::input("move turns the tool axis by 180 degrees; split it".to_string()))?;
-    let ax_total = dot(d_total, mean_axis).abs();
-    let n_ramp = {
-        let perp = norm(reject(d_total, mean_axis));
-        if ax_total > 1e-9 && perp > 1e-9 { (ax_total / tol).ceil() as usize } else { 1 }
-    };
-    let n = n_turn.max(n_ramp).max(1);
+    let n = n_turn.max(1);
     if n > MAX_PIECES {
         return Err(Error::input(format!(
             "move {:?} -> {:?} needs {n} pieces at tolerance {tol} mm (more than {MAX_PIECES}); split it or raise the tolerance",
@@ -344,26 +437,17 @@ fn move_pieces(mv: &Move, cutter: &Cutter, tol: f64, out: &mut Vec<Piece>) -> Re
         let du = dot(d, a_up);
         let d_perp = reject(d, a_up);
         let (r, l) = (cutter.radius, cutter.length);
-        match cutter.kind {
-            CutterKind::Flat => out.push(Piece::Prism {
-                origin: p0,
-                a_up,
-                d: d_perp,
-                u_lo: du.min(0.0),
-                u_hi: l + du.max(0.0),
-                radius: r,
-            }),
-            CutterKind::Ball => {
-                out.push(Piece::Capsule { c0: add(p0, scale(a_up, r)), c1: add(p1, scale(a_up, r)), radius: r });
-                out.push(Piece::Prism {
-                    origin: p0,
-                    a_up,
-                    d: d_perp,
-                    u_lo: r + du.min(0.0),
-                    u_hi: l + du.max(0.0),
-                    radius: r,
-                });
-            }
+        let ramp = du.abs() > 1e-9 && norm(d_perp) > 1e-9;
+        // The cylindrical body (the whole flat end mill; the shank above a ball's centre).
+        let u_body = if cutter.kind == CutterKind::Ball { r } else { 0.0 };
+        if ramp {
+            out.push(Piece::Sweep { origin: p0, a_up, dq: d_perp, du, u_lo: u_body, u_hi: l, radius: r });
+        } else {
+            // Normal to the axis (du = 0) or along it (d_perp = 0): a prism, lengthened by du.
+            out.push(Piece::Prism { origin: p0, a_up, d: d_perp, u_lo: u_body + du.min(0.0), u_hi: l + du.max(0.0), radius: r });
+        }
+        if cutter.kind == CutterKind::Ball {
+            out.push(Piece::Capsule { c0: add(p0, scale(a_up, r)), c1: add(p1, scale(a_up, r)), radius: r });
         }
     }
     Ok(())
@@ -378,6 +462,50 @@ struct Placed {
     nrows: usize,
     col0: usize,
     col1: usize,
+}
+
+/// Running sums of a chip over rays (see [`Engagement`]).
+#[derive(Debug, Clone, Copy)]
+struct ChipStats {
+    volume: f64,
+    lat_min: f64,
+    lat_max: f64,
+    lat_moment: f64,
+    depth_max: f64,
+    rays: usize,
+}
+
+impl Default for ChipStats {
+    fn default() -> Self {
+        ChipStats { volume: 0.0, lat_min: f64::INFINITY, lat_max: f64::NEG_INFINITY, lat_moment: 0.0, depth_max: 0.0, rays: 0 }
+    }
+}
+
+impl ChipStats {
+    fn merge(a: Self, b: Self) -> Self {
+        ChipStats {
+            volume: a.volume + b.volume,
+            lat_min: a.lat_min.min(b.lat_min),
+            lat_max: a.lat_max.max(b.lat_max),
+            lat_moment: a.lat_moment + b.lat_moment,
+            depth_max: a.depth_max.max(b.depth_max),
+            rays: a.rays + b.rays,
+        }
+    }
+
+    fn finish(self) -> Engagement {
+        if self.rays == 0 {
+            return Engagement::default();
+        }
+        Engagement {
+            volume_mm3: self.volume,
+            depth_max_mm: self.depth_max,
+            lateral_min_mm: self.lat_min,
+            lateral_max_mm: self.lat_max,
+            lateral_centroid_mm: if self.volume > 0.0 { self.lat_moment / self.volume } else { 0.0 },
+            rays_cut: self.rays,
+        }
+    }
 }
 
 /// The stock of a turned part as a radius on a (theta, x) grid, part frame, mm. See the module
@@ -681,57 +809,71 @@ impl HeightField {
     /// start; lateral coordinates are measured from the tool axis through the start point, at the
     /// surface point of each shortened ray.
     pub fn engagement(&self, mv: &Move, cutter: &Cutter, tolerance_mm: f64) -> Result<Engagement> {
-        let pieces = Self::pieces_of(std::slice::from_ref(mv), cutter, tolerance_mm)?;
-        let placed = self.place(&pieces);
-        let axis = unit(mv.axis_start, "move axis_start")?;
-        let feed = reject(sub(mv.end, mv.start), axis);
-        let lat_dir = if norm(feed) > 1e-12 { unit(cross(axis, feed), "lateral direction")? } else { [0.0; 3] };
-        let (nt, nx) = (self.n_theta, self.n_x);
-        let (dth, dx) = (self.d_theta(), self.dx());
-        let zero = (0.0, f64::INFINITY, f64::NEG_INFINITY, 0.0, 0.0, 0usize);
+        let (placed, lat_dir) = self.prepare_engagement(mv, cutter, tolerance_mm)?;
         let stats = self
             .r
-            .par_chunks(nx)
+            .par_chunks(self.n_x)
+            .enumerate()
+            .map(|(j, row)| self.row_chip(j, row, &placed, mv, lat_dir, &mut Vec::new()))
+            .reduce(ChipStats::default, ChipStats::merge);
+        Ok(stats.finish())
+    }
+
+    /// Remove what one move sweeps and return the chip it removed (exactly what
+    /// [`engagement`] reports before the cut), in one pass over the rays.
+    ///
+    /// [`engagement`]: HeightField::engagement
+    pub fn cut_engaged(&mut self, mv: &Move, cutter: &Cutter, tolerance_mm: f64) -> Result<Engagement> {
+        let (placed, lat_dir) = self.prepare_engagement(mv, cutter, tolerance_mm)?;
+        let grid = HeightField { r: Vec::new(), ..*self };
+        let stats = self
+            .r
+            .par_chunks_mut(self.n_x)
             .enumerate()
             .map(|(j, row)| {
-                let here: Vec<&Placed> = placed.iter().filter(|p| Self::covers_row(p, j, nt)).collect();
-                if here.is_empty() {
-                    return zero;
-                }
                 let mut upd = Vec::new();
-                self.row_updates(j, row, &here, &mut upd);
-                let th = self.theta(j);
-                let (c, s) = (th.cos(), th.sin());
-                let mut acc = zero;
-                for (i, old, new) in upd {
-                    let wgt = if i == 0 || i + 1 == nx { 0.5 } else { 1.0 };
-                    let vol = wgt * 0.5 * (old * old - new * new) * dth * dx;
-                    let p = [self.x(i), old * c, old * s];
-                    let lat = dot(sub(p, mv.start), lat_dir);
-                    acc.0 += vol;
-                    acc.1 = acc.1.min(lat);
-                    acc.2 = acc.2.max(lat);
-                    acc.3 += vol * lat;
-                    acc.4 = f64::max(acc.4, old - new);
-                    acc.5 += 1;
+                let acc = grid.row_chip(j, row, &placed, mv, lat_dir, &mut upd);
+                for (i, _, new) in upd {
+                    row[i] = new;
                 }
                 acc
             })
-            .reduce(
-                || zero,
-                |a, b| (a.0 + b.0, a.1.min(b.1), a.2.max(b.2), a.3 + b.3, a.4.max(b.4), a.5 + b.5),
-            );
-        if stats.5 == 0 {
-            return Ok(Engagement::default());
+            .reduce(ChipStats::default, ChipStats::merge);
+        Ok(stats.finish())
+    }
+
+    fn prepare_engagement(&self, mv: &Move, cutter: &Cutter, tolerance_mm: f64) -> Result<(Vec<Placed>, V3)> {
+        let pieces = Self::pieces_of(std::slice::from_ref(mv), cutter, tolerance_mm)?;
+        let axis = unit(mv.axis_start, "move axis_start")?;
+        let feed = reject(sub(mv.end, mv.start), axis);
+        let lat_dir = if norm(feed) > 1e-12 { unit(cross(axis, feed), "lateral direction")? } else { [0.0; 3] };
+        Ok((self.place(&pieces), lat_dir))
+    }
+
+    /// The chip one row gives up to the placed pieces (and the updates, in `upd`).
+    fn row_chip(&self, j: usize, row: &[f64], placed: &[Placed], mv: &Move, lat_dir: V3,
+                upd: &mut Vec<(usize, f64, f64)>) -> ChipStats {
+        let here: Vec<&Placed> = placed.iter().filter(|p| Self::covers_row(p, j, self.n_theta)).collect();
+        let mut acc = ChipStats::default();
+        if here.is_empty() {
+            return acc;
         }
-        Ok(Engagement {
-            volume_mm3: stats.0,
-            depth_max_mm: stats.4,
-            lateral_min_mm: stats.1,
-            lateral_max_mm: stats.2,
-            lateral_centroid_mm: if stats.0 > 0.0 { stats.3 / stats.0 } else { 0.0 },
-            rays_cut: stats.5,
-        })
+        self.row_updates(j, row, &here, upd);
+        let th = self.theta(j);
+        let (c, s) = (th.cos(), th.sin());
+        let (dth, dx, nx) = (self.d_theta(), self.dx(), self.n_x);
+        for &(i, old, new) in upd.iter() {
+            let wgt = if i == 0 || i + 1 == nx { 0.5 } else { 1.0 };
+            let vol = wgt * 0.5 * (old * old - new * new) * dth * dx;
+            let lat = dot(sub([self.x(i), old * c, old * s], mv.start), lat_dir);
+            acc.volume += vol;
+            acc.lat_min = acc.lat_min.min(lat);
+            acc.lat_max = acc.lat_max.max(lat);
+            acc.lat_moment += vol * lat;
+            acc.depth_max = acc.depth_max.max(old - new);
+            acc.rays += 1;
+        }
+        acc
     }
 
     /// The stock's outer surface as a closed, outward-oriented triangle mesh in the part frame
@@ -893,13 +1035,12 @@ mod tests {
     }
 
     #[test]
-    fn ramps_overcut_by_at_most_the_tolerance() {
+    fn ramps_are_swept_exactly() {
         let cutter = Cutter::new(CutterKind::Flat, 3.0, 30.0).unwrap();
         // Ramp from depth 0 at x=-10 to depth 2 at x=+10: the floor under the centre is the line.
         let mv = Move { start: [-10.0, 0.0, R0], end: [10.0, 0.0, R0 - 2.0], axis_start: [0.0, 0.0, -1.0], axis_end: [0.0, 0.0, -1.0] };
-        let tol = 0.01;
         let mut f = field(720, 401);
-        f.cut(&[mv], &cutter, tol).unwrap();
+        f.cut(&[mv], &cutter, 0.01).unwrap();
         let j = row_of(&f, PI / 2.0);
         for i in 0..f.n_x() {
             let x = f.x(i);
@@ -907,12 +1048,44 @@ mod tests {
                 continue;
             }
             // The flat bottom trailing behind the tip stays at the tip height of the latest
-            // point whose disc covers x: the floor is the ramp height at x + R (the disc's front
-            // edge has passed x by then).
+            // point whose disc covers x: the floor is the ramp height at x + R.
             let floor_exact = R0 - 2.0 * ((x + 3.0).min(10.0) + 10.0) / 20.0;
             let r = f.radii()[j * f.n_x() + i];
-            assert!(r <= floor_exact + 1e-9, "x={x}: under-cut {r} vs {floor_exact}");
-            assert!(r >= floor_exact - tol - 1e-9, "x={x}: over-cut {} > tol", floor_exact - r);
+            assert!((r - floor_exact).abs() < 1e-9, "x={x}: {r} vs {floor_exact}");
+        }
+    }
+
+    #[test]
+    fn oblique_sweeps_match_dense_sampling_of_the_tool() {
+        // A tilted tool on a 3-D ramp: the closed-form sweep against the union of 4000 static
+        // tool instances along the move (which it must contain, and exceed only by the
+        // sampling gap).
+        for kind in [CutterKind::Flat, CutterKind::Ball] {
+            let cutter = Cutter::new(kind, 2.5, 20.0).unwrap();
+            let ax = { let a = [0.0, 0.25, -1.0]; let n = norm(a); scale(a, 1.0 / n) };
+            let mv = Move { start: [-6.0, -1.0, R0 + 0.5], end: [7.0, 2.0, R0 - 1.5], axis_start: ax, axis_end: ax };
+            let mut exact = field(1440, 161);
+            exact.cut(&[mv], &cutter, 0.01).unwrap();
+            let n = 4000;
+            let samples: Vec<Move> = (0..=n)
+                .map(|k| {
+                    let t = k as f64 / n as f64;
+                    let p = add(mv.start, scale(sub(mv.end, mv.start), t));
+                    Move { start: p, end: p, axis_start: ax, axis_end: ax }
+                })
+                .collect();
+            let mut dense = field(1440, 161);
+            dense.cut(&samples, &cutter, 0.01).unwrap();
+            let step = norm(sub(mv.end, mv.start)) / n as f64;
+            let mut worst: f64 = 0.0;
+            for (a, b) in exact.radii().iter().zip(dense.radii()) {
+                assert!(*a <= *b + 1e-9, "{kind:?}: sweep misses material the tool reaches ({a} > {b})");
+                worst = worst.max(b - a);
+            }
+            // Sampling gap on a tilted flat bottom: the tool moves `step`, its bottom edge by at
+            // most step over the slope.
+            assert!(worst < step, "{kind:?}: sweep exceeds the sampled union by {worst}");
+            assert!(exact.volume() < field(1440, 161).volume());
         }
     }
 
@@ -945,8 +1118,15 @@ mod tests {
         assert!((e.depth_max_mm - depth).abs() < 0.4, "a_p {}", e.depth_max_mm);
         // Lateral = axis x feed = (0,0,-1) x (1,0,0) = (0,-1,0): material at +y is negative.
         assert!(e.lateral_centroid_mm < 0.0);
-        // Engagement does not change the stock.
+        // Engagement does not change the stock; cut_engaged reports the same chip and cuts it.
         assert_eq!(f.radii()[0], R0 - 10.0);
+        let mut g = f.clone();
+        let e2 = g.cut_engaged(&mv, &cutter, 0.01).unwrap();
+        assert_eq!(e, e2);
+        let mut h = f.clone();
+        let vol = h.cut(&[mv], &cutter, 0.01).unwrap();
+        assert!((vol - e.volume_mm3).abs() < 1e-9 * vol);
+        assert_eq!(g.radii(), h.radii());
     }
 
     #[test]
