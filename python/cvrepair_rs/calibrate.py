@@ -55,6 +55,9 @@ class CalibrationParams(BaseModel):
     min_revolution: float = Field(0.25, gt=0, le=1, description="fewest revolutions per station (0.25 = a quarter turn)")
     max_residual_mm: float = Field(0.5, gt=0, description="robust residual scale above which the surface is 'not a cylinder', mm")
     max_iter: int = Field(30, ge=1, le=500, description="joint Levenberg-Marquardt iterations")
+    tilt_prior_deg: float = Field(1.0, ge=0, description=(
+        "prior std of the cross-section laser's tilt about its nominal pose (the mount's tolerance), deg; 0 = none. "
+        "A cross-section sees the tilt only to second order, where it trades off against the radius"))
     roll_prior_deg: float = Field(0.5, gt=0, description=(
         "prior std of a non-cross-section scanner's roll about the rotation axis, deg: a longitudinal line sees that "
         "roll (and its offset normal to the laser plane) only to second order, so it is kept near nominal"))
@@ -174,17 +177,28 @@ def _stage_part0(c0: np.ndarray, u: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------ per-profile fits
 
 def profile_fits(scan: Scan, radius_mm: float, params: CalibrationParams) -> dict[str, np.ndarray]:
-    """Robust geometric circle per profile (laser plane x_L, z_L, mm) and the constrained ellipse
-    E_s(theta) (semi-minor = ``radius_mm``) the paper's method uses. Profiles with too few valid
-    points or a failed fit are marked ``ok = False``; their numbers are 0, never NaN."""
-    x = np.ascontiguousarray(scan.x, dtype=np.float64)
-    z = np.ascontiguousarray(scan.z, dtype=np.float64)
-    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 30, params.min_points_per_profile)
-    ell = _native.fit_ellipses_batch(x, z, float(radius_mm), True, params.profile_robust, 30, params.min_points_per_profile)
-    ok = circ["ok"] & ell["ok"]
+    """Robust geometric circle per profile (laser plane x_L, z_L, mm), batched in Rust.
+    Profiles with too few valid points or a failed fit are marked ``ok = False``; their numbers
+    are 0, never NaN. (The paper's constrained ellipses E_s are fitted only where its method
+    needs them, near the ends A and B of E_i's major axis.)"""
+    x, z, _, _ = _grid(scan)
+    circ = _native.fit_circles_batch(x, z, "geometric", params.profile_robust, 15, params.min_points_per_profile)
     return {"centre": circ["params"][:, :2], "radius": circ["params"][:, 2], "std": circ["std"], "rms": circ["rms"],
-            "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": ok, "inliers": circ["inliers"],
-            "ellipse": ell["params"], "n_valid": scan.valid.sum(axis=1)}
+            "sigma": circ["sigma"], "n_inliers": circ["n_inliers"], "ok": circ["ok"], "inliers": circ["inliers"],
+            "n_valid": scan.valid.sum(axis=1), "profile_robust": params.profile_robust,
+            "min_points": params.min_points_per_profile}
+
+
+def _semi_major_near(scan: Scan, fits: dict[str, Any], rows: np.ndarray, i: int, win: int, radius_mm: float) -> float:
+    """Median semi-major axis of the constrained ellipses E_s (semi-minor = radius) of the
+    profiles within +-win of station row i."""
+    j = rows[np.arange(i - win, i + win + 1) % rows.size]
+    step = max(1, scan.points_per_profile // 256)  # ~256 points per profile are plenty for a semi-axis
+    x = np.ascontiguousarray(scan.x[j, ::step], dtype=np.float64)
+    z = np.ascontiguousarray(scan.z[j, ::step], dtype=np.float64)
+    e = _native.fit_ellipses_batch(x, z, float(radius_mm), True, fits["profile_robust"], 15, fits["min_points"])
+    a = e["params"][e["ok"], 2]
+    return float(np.median(a)) if a.size else float(radius_mm)
 
 
 def _check_station_coverage(scan: Scan, fits: dict[str, np.ndarray], params: CalibrationParams) -> list[np.ndarray]:
@@ -233,13 +247,17 @@ def _eq_residual(xA: float, s: float, l_ab: float, psi: float, sin_bA: float, si
     return np.array([abs(v_ab1[2]) / np.linalg.norm(v_ab1) - sin_bA, abs(v_a1b[2]) / np.linalg.norm(v_a1b) - sin_bB])
 
 
-def solve_paper_equations(l_ab: float, psi: float, beta_A: float, beta_B: float) -> dict[str, Any]:
+def solve_paper_equations(l_ab: float, psi: float, beta_A: float, beta_B: float, *, x_A0: float | None = None,
+                          x_ra0: float = 0.01) -> dict[str, Any]:
     """Solve the corrected Eqs. (6)-(10) for x_A and x_ra by damped Gauss-Newton (numeric
-    Jacobian) from x_A = l_AB / 2, x_ra = 0.01; then Eq. (2) for u_cl and Eq. (1) (with the
-    normalisation of the skew-line distance) for alpha_rc and d_rc. Returns the values and
-    ``converged``; never NaN (an unsolvable set returns the start values and converged=False)."""
+    Jacobian) from x_A = ``x_A0`` (default l_AB / 2), x_ra = ``x_ra0``; then Eq. (2) for u_cl
+    and Eq. (1) (with the normalisation of the skew-line distance) for alpha_rc and d_rc.
+
+    The system is even in x_ra and, for psi near pi, its two equations are nearly dependent, so
+    it has several roots (docs/calibration.md): the root found is the one the start leads to.
+    Returns the values and ``converged``; never NaN."""
     sA, sB = math.sin(beta_A), math.sin(beta_B)
-    x = np.array([l_ab / 2.0, 0.01])
+    x = np.array([l_ab / 2.0 if x_A0 is None else float(x_A0), float(x_ra0)])
     f = _eq_residual(x[0], x[1], l_ab, psi, sA, sB)
     lam = 1e-3
     for _ in range(100):
@@ -303,7 +321,6 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
     ecc_vec, s_pos = [], []
     for k, rows in enumerate(stations):
         cen = fits["centre"][rows]
-        E = fits["ellipse"][rows]
         theta = scan.theta[rows]
         ei = _native.fit_ellipse(np.ascontiguousarray(cen[:, 0]), np.ascontiguousarray(cen[:, 1]), None, True, "huber")
         a, b, ang = ei["semi_major"], ei["semi_minor"], ei["angle"]
@@ -312,12 +329,8 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
         iA = int(np.argmin(np.linalg.norm(cen - A_pt, axis=1)))
         iB = int(np.argmin(np.linalg.norm(cen - B_pt, axis=1)))
         win = max(2, rows.size // 72)  # average E_s over +-5 deg of rotation around A and B
-
-        def semi_major_near(i: int) -> float:
-            j = np.arange(i - win, i + win + 1) % rows.size
-            return float(np.median(E[j, 2]))
-
-        aA, aB = semi_major_near(iA), semi_major_near(iB)
+        aA = _semi_major_near(scan, fits, rows, iA, win, radius_mm)
+        aB = _semi_major_near(scan, fits, rows, iB, win, radius_mm)
         # beta = asin(r_c / a) (the printed pi/2 - acos(a / r_c) inverts the ratio).
         bA = math.asin(min(1.0, radius_mm / aA)) if aA > 0 else math.pi / 2
         bB = math.asin(min(1.0, radius_mm / aB)) if aB > 0 else math.pi / 2
@@ -362,9 +375,18 @@ def paper_method(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndar
 
 # --------------------------------------------------------------------------- joint estimator
 
+_GRIDS: dict[int, tuple] = {}
+
+
 def _grid(scan: Scan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    return (np.ascontiguousarray(scan.x, dtype=np.float64), np.ascontiguousarray(scan.z, dtype=np.float64),
-            np.ascontiguousarray(scan.theta, dtype=np.float64), np.ascontiguousarray(scan.station, dtype=np.int64))
+    """float64 C-contiguous (x, z, theta, station) of a scan, converted once per calibrate call."""
+    key = id(scan)
+    hit = _GRIDS.get(key)
+    if hit is None or hit[0] is not scan:
+        hit = (scan, np.ascontiguousarray(scan.x, dtype=np.float64), np.ascontiguousarray(scan.z, dtype=np.float64),
+               np.ascontiguousarray(scan.theta, dtype=np.float64), np.ascontiguousarray(scan.station, dtype=np.int64))
+        _GRIDS[key] = hit
+    return hit[1:]
 
 
 def _cross_section_init(scan: Scan, fits: dict[str, np.ndarray], stations: list[np.ndarray], radius0: float):
@@ -433,6 +455,22 @@ def _std_list(a: Any) -> Any:
     return np.asarray(a, dtype=np.float64).tolist()
 
 
+def _joint(x, z, th, st, poses, centre, radius, free_rot, free_tr, free_centre, free_radius, params, prior):
+    """The joint fit, coarse to fine: on scans of many profiles the iterations from the initial
+    guess run on every ``stride``-th profile, and the full data only polish the result (a few
+    iterations) and give the covariance."""
+    M = x.shape[0]
+    stride = max(1, M // 300)
+    args = (list(map(float, centre)), float(radius), free_rot, free_tr, free_centre, bool(free_radius), params.robust)
+    if stride > 1:
+        sub = slice(None, None, stride)
+        coarse = _native.fit_cylinder_joint(*(np.ascontiguousarray(a[sub]) for a in (x, z, th, st)), poses, *args,
+                                            params.max_iter, 50, list(prior))
+        poses = np.ascontiguousarray(coarse["T_stage_laser"])
+        args = (list(map(float, coarse["centre"])), float(coarse["radius"])) + args[2:]
+    return _native.fit_cylinder_joint(x, z, th, st, poses, *args, params.max_iter if stride == 1 else 2, 50, list(prior))
+
+
 def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationParams):
     label = _scan_label(scan)
     fits = profile_fits(scan, radius_mm, params)
@@ -453,8 +491,9 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     free_tr = [[False, True, True] for _ in range(K)]
     free_centre = [True, True, K >= 2, K >= 2]
     x, z, th, st = _grid(scan)
-    fit = _native.fit_cylinder_joint(x, z, th, st, poses0, list(map(float, centre0)), float(r0), free_rot, free_tr,
-                                     free_centre, bool(params.fit_radius), params.robust, params.max_iter, 50)
+    prior = np.zeros(3 + 3 * K + 5)
+    prior[1:3] = math.radians(params.tilt_prior_deg)
+    fit = _joint(x, z, th, st, poses0, centre0, r0, free_rot, free_tr, free_centre, params.fit_radius, params, prior)
     if fit["sigma"] > params.max_residual_mm:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm of the cylinder fit exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not a cylinder")
@@ -469,10 +508,29 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
     if abs(vals["radius_mm"] - radius_mm) > params.radius_tolerance_mm:
         raise CalibrationError(f"{label}: fitted radius {vals['radius_mm']:.3f} mm is far from the nominal {radius_mm} mm")
     held, free = _mount_dofs(free_rot, free_tr, K)
+    if params.tilt_prior_deg > 0:
+        free = [f + (f" (prior {params.tilt_prior_deg} deg about nominal)" if f.startswith("rotation") else "") for f in free]
     return fits, stations, paper, fit, vals, std, held, free
 
 
-def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float, params: CalibrationParams):
+def _other_mount_figures(fit: dict[str, Any], T_table_stage: np.ndarray, step: np.ndarray) -> dict[str, Any]:
+    """Figures of a non-cross-section mount from its joint fit perturbed by ``step``: the refined
+    ``T_table_laser``, the rotation axis in its laser frame and the axis's trace in the plane."""
+    P, _, _ = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
+    T_L_S = inv(P[0])
+    d = T_L_S[:3, 0]
+    o = P[0, :3, 3]
+    p = T_L_S[:3, :3] @ np.array([o[0], 0.0, 0.0]) + T_L_S[:3, 3]   # axis point nearest the laser origin
+    # Trace of the axis in the laser plane: direction angle in (x_L, z_L), height at x_L = 0.
+    t0 = -p[0] / d[0] if abs(d[0]) > 1e-9 else 0.0
+    q = p + t0 * d
+    return {"T_table_laser": np.einsum("ij,kjl->kil", T_table_stage, P), "axis_point_L": p, "axis_direction_L": d,
+            "trace_angle_deg": math.degrees(math.atan2(d[2], d[0])), "trace_height_mm": q[2], "normal_offset_mm": q[1],
+            "laser_tilt_deg": math.degrees(math.asin(min(1.0, abs(d[1])))), "yaw_deg": math.degrees(math.atan2(d[1], d[0]))}
+
+
+def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0: np.ndarray, radius: float,
+                           params: CalibrationParams, radius_std: float = 0.0):
     """Refine ``T_table_laser`` of a mount from its scan of the same cylinder (known from the
     cross-section): every pose DOF except the translation along the axis."""
     label = _scan_label(scan)
@@ -496,27 +554,30 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
     x, z, th, st = _grid(scan)
     prior = np.zeros(3 + 3 * K + 5)
     prior[0] = math.radians(params.roll_prior_deg)
-    fit = _native.fit_cylinder_joint(x, z, th, st, poses0, centre, float(radius), free_rot, free_tr,
-                                     [False] * 4, False, params.robust, params.max_iter, 50, list(prior))
+    fit = _joint(x, z, th, st, poses0, centre, radius, free_rot, free_tr, [False] * 4, False, params, prior)
     if fit["sigma"] > params.max_residual_mm:
         raise CalibrationError(f"{label}: robust residual scale {fit['sigma']:.3f} mm against the calibrated cylinder exceeds "
                                f"{params.max_residual_mm} mm; the scanned surface is not the standard cylinder")
 
-    def fun(step):
-        P, _, _ = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
-        T_L_S = inv(P[0])
-        d = T_L_S[:3, 0]
-        o = P[0, :3, 3]
-        p = T_L_S[:3, :3] @ np.array([o[0], 0.0, 0.0]) + T_L_S[:3, 3]   # axis point nearest the laser origin
-        # Trace of the axis in the laser plane: direction angle in (x_L, z_L), height at x_L = 0.
-        t0 = -p[0] / d[0] if abs(d[0]) > 1e-9 else 0.0
-        q = p + t0 * d
-        return {"T_table_laser": np.einsum("ij,kjl->kil", T_table_stage, P), "axis_point_L": p, "axis_direction_L": d,
-                "trace_angle_deg": math.degrees(math.atan2(d[2], d[0])), "trace_height_mm": q[2], "normal_offset_mm": q[1],
-                "laser_tilt_deg": math.degrees(math.asin(min(1.0, abs(d[1])))),
-                "yaw_deg": math.degrees(math.atan2(d[1], d[0]))}
+    def fun_for(f):
+        return lambda step: _other_mount_figures(f, T_table_stage, step)
 
+    fun = fun_for(fit)
     vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    if radius_std > 0:
+        # The cylinder is held at the cross-section's estimate: add its radius uncertainty (it
+        # moves the trace height one to one): the difference of two warm-started refits, at r and
+        # r + 1 std, on every few profiles (a sensitivity, so a subsample suffices).
+        sub = slice(None, None, max(1, x.shape[0] // 300))
+        xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
+        start = np.ascontiguousarray(fit["T_stage_laser"])
+        v = []
+        for r_try in (radius, radius + radius_std):
+            f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, centre, float(r_try), free_rot, free_tr, [False] * 4,
+                                            False, params.robust, 6, 50, list(prior))
+            v.append(fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0])))
+        for k in std:
+            std[k] = np.sqrt(np.asarray(std[k]) ** 2 + (np.asarray(v[1][k]) - np.asarray(v[0][k])) ** 2)
     held, free = _mount_dofs(free_rot, free_tr, K)
     held.append("the cylinder (centre line and radius are taken from the cross-section calibration)")
     held.append(f"roll about the rotation axis: estimated with a prior of {params.roll_prior_deg} deg about nominal "
@@ -525,6 +586,17 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
 
 
 # ----------------------------------------------------------------------------------- public
+
+def _profile_subset(scan: Scan, stride: int) -> Scan:
+    """Every ``stride``-th profile of ``scan`` (same poses and metadata)."""
+    if stride <= 1:
+        return scan
+    import dataclasses
+
+    sl = slice(None, None, stride)
+    return dataclasses.replace(scan, x=scan.x[sl], z=scan.z[sl], t=scan.t[sl], theta=scan.theta[sl],
+                               station=scan.station[sl], intensity=None if scan.intensity is None else scan.intensity[sl])
+
 
 def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.ndarray, T_stage_part0: np.ndarray,
                      radius_mm: float) -> dict[str, np.ndarray]:
@@ -543,12 +615,13 @@ def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.nd
 def compensation_summary(dev: np.ndarray, profile: np.ndarray, n_profiles: int) -> dict[str, float]:
     """Systematic radial deviation: the RMS over profiles of each profile's median deviation
     (the scanner noise averages out; what remains is mis-calibration), plus the point RMS."""
-    med = np.zeros(n_profiles)
-    cnt = np.bincount(profile, minlength=n_profiles)
-    order = np.argsort(profile, kind="stable")
-    splits = np.split(dev[order], np.cumsum(cnt)[:-1])
-    used = [i for i, s in enumerate(splits) if s.size]
-    med = np.array([np.median(splits[i]) for i in used])
+    # Per-profile medians from one lexicographic sort (profile, deviation).
+    order = np.lexsort((dev, profile))
+    p_sorted, d_sorted = profile[order], dev[order]
+    starts = np.flatnonzero(np.r_[True, p_sorted[1:] != p_sorted[:-1]])
+    ends = np.r_[starts[1:], p_sorted.size]
+    lo, hi = (starts + ends - 1) // 2, (starts + ends) // 2
+    med = 0.5 * (d_sorted[lo] + d_sorted[hi])
     inl = np.abs(dev - np.median(dev)) < 5 * 1.4826 * np.median(np.abs(dev - np.median(dev))) + 1e-9
     return {"systematic_rms_mm": float(np.sqrt(np.mean(med ** 2))), "max_abs_profile_median_mm": float(np.abs(med).max()),
             "point_rms_mm": float(np.sqrt(np.mean(dev[inl] ** 2)))}
@@ -598,7 +671,8 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         }
     }
     for sc in others:
-        ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p)
+        ofit, ov, os_, oheld, ofree = _calibrate_other_mount(sc, T_table_stage, T_stage_part0, vals["radius_mm"], p,
+                                                             float(std["radius_mm"]) if p.fit_radius else 0.0)
         mounts_out[sc.mount] = {
             "archive": str(sc.path) if sc.path else "", "kind": sc.kind,
             "T_table_laser": ov["T_table_laser"], "T_table_laser_std": os_["T_table_laser"],
@@ -618,10 +692,12 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
     # Compensation on every scan: nominal chain vs calibrated chain.
     comp = {}
     for sc in items:
-        before = radial_deviation(sc, sc.T_table_laser_nominal, np.eye(4), sc.T_stage_part0_nominal, float(radius_mm))
-        after = radial_deviation(sc, mounts_out[sc.mount]["T_table_laser"], T_table_stage, T_stage_part0, float(radius_mm))
-        b = compensation_summary(before["deviation"], before["profile"], sc.num_profiles)
-        a = compensation_summary(after["deviation"], after["profile"], sc.num_profiles)
+        # A summary statistic: at most ~600 evenly spaced profiles are enough.
+        sub = _profile_subset(sc, max(1, sc.num_profiles // 600))
+        before = radial_deviation(sub, sub.T_table_laser_nominal, np.eye(4), sub.T_stage_part0_nominal, float(radius_mm))
+        after = radial_deviation(sub, mounts_out[sc.mount]["T_table_laser"], T_table_stage, T_stage_part0, float(radius_mm))
+        b = compensation_summary(before["deviation"], before["profile"], sub.num_profiles)
+        a = compensation_summary(after["deviation"], after["profile"], sub.num_profiles)
         comp[sc.mount] = {"before": b, "after": a,
                           "reduction": 1.0 - a["systematic_rms_mm"] / b["systematic_rms_mm"] if b["systematic_rms_mm"] > 0 else 0.0}
     station_fits = []
@@ -632,7 +708,6 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
             "residual_rms_mean_mm": float(np.mean(fits["rms"][rows])),
             "profile_index": rows, "theta_rad": xs.theta[rows], "centre_L_mm": fits["centre"][rows],
             "radius_mm": fits["radius"][rows], "radius_mm_std": fits["std"][rows, 2], "rms_mm": fits["rms"][rows],
-            "ellipse_semi_major_mm": fits["ellipse"][rows, 2],
         })
     joint = {
         "radius_mm": vals["radius_mm"], "radius_mm_std": std["radius_mm"],
@@ -669,6 +744,7 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         "methods": {"joint": joint, "paper": paper_out},
         "compensation": comp,
     }
+    _GRIDS.clear()
     return _clean(out)
 
 

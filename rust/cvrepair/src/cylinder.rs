@@ -155,6 +155,8 @@ pub struct JointFit {
     pub n_inliers: usize,
     /// LM iterations taken.
     pub iterations: usize,
+    /// Final robustly weighted sum of squared residuals (mm^2), priors excluded.
+    pub cost: f64,
     /// RMS residual of each profile's inliers (0 for a profile without valid points), mm.
     pub profile_rms: Vec<f64>,
 }
@@ -193,7 +195,7 @@ fn point_residual_3d(
     z: f64,
     centre: &[f64; 4],
     radius: f64,
-) -> (f64, SVector<f64, LOCAL>, f64) {
+) -> (f64, SVector<f64, LOCAL>, f64, f64, Vector3<f64>) {
     let p_s = st.r0 * x + st.r2 * z + st.t;
     let q = Vector3::new(p_s.x, ct * p_s.y + stt * p_s.z, -stt * p_s.y + ct * p_s.z);
     let w = q - Vector3::new(0.0, centre[0], centre[1]);
@@ -215,11 +217,34 @@ fn point_residual_3d(
     // tilting shrinks the noise (see module docs).
     let ny = n_s.dot(&st.r1);
     let g = (1.0 - ny * ny).max(1e-4).sqrt();
-    (rho - radius, j, g)
+    (rho - radius, j, g, ny, st.r1.cross(&n_s))
 }
 
-/// In-plane residual `f / g` and its Jacobian `J / g` (the derivative of `g`, which multiplies
-/// the residual itself, is left out: Gauss-Newton's usual small-residual approximation).
+/// In-plane residual `f / g` only (no Jacobian): the cost, scale and residual passes.
+#[inline]
+fn point_value(st: &StationPrep, ct: f64, stt: f64, x: f64, z: f64, centre: &[f64; 4], u: &Vector3<f64>, radius: f64) -> f64 {
+    let p_s = st.r0 * x + st.r2 * z + st.t;
+    let q = Vector3::new(p_s.x, ct * p_s.y + stt * p_s.z, -stt * p_s.y + ct * p_s.z);
+    let w = Vector3::new(q.x, q.y - centre[0], q.z - centre[1]);
+    let a = w.dot(u);
+    let perp = w - u * a;
+    let rho2 = perp.norm_squared();
+    let rho = rho2.sqrt().max(1e-300);
+    // n_S . y_L with n = perp / rho, n_S = Rx(theta) n.
+    let ny = (perp.x * st.r1.x + (ct * perp.y - stt * perp.z) * st.r1.y + (stt * perp.y + ct * perp.z) * st.r1.z) / rho;
+    let g = (1.0 - ny * ny).max(1e-4).sqrt();
+    (rho - radius) / g
+}
+
+/// Unit direction of the centre line `(1, w_y, w_z)`.
+#[inline]
+fn centre_dir(centre: &[f64; 4]) -> Vector3<f64> {
+    Vector3::new(1.0, centre[2], centre[3]).normalize()
+}
+
+/// In-plane residual `f / g` and its Jacobian, including the change of `g` with the pose
+/// rotation (without it the Gauss-Newton fixed point is not the minimum of the in-plane cost and
+/// a tilted cross-section laser comes out biased).
 #[inline]
 fn point_residual(
     st: &StationPrep,
@@ -230,8 +255,17 @@ fn point_residual(
     centre: &[f64; 4],
     radius: f64,
 ) -> (f64, SVector<f64, LOCAL>) {
-    let (f, j, g) = point_residual_3d(st, ct, stt, x, z, centre, radius);
-    (f / g, j / g)
+    let (f, mut j, g, ny, r1xn) = point_residual_3d(st, ct, stt, x, z, centre, radius);
+    // d(f/g) = f'/g - f g'/g^2 with g' = -ny ny'/g; ny = n_S . y_L changes with the pose rotation
+    // as ny'(omega) = (y_L x n_S) (the surface normal's own change is left out: second order).
+    let k = f * ny / (g * g * g);
+    for a in 0..3 {
+        j[a] = j[a] / g + k * r1xn[a];
+    }
+    for a in 3..LOCAL {
+        j[a] /= g;
+    }
+    (f / g, j)
 }
 
 fn validate(profiles: &Profiles<'_>, model: &CylinderModel) -> Result<()> {
@@ -316,8 +350,17 @@ fn accumulate(
                     if w == 0.0 {
                         continue;
                     }
-                    block.0.ger(w, &jac, &jac, 1.0);
-                    block.1 += jac * (w * r);
+                    // Upper triangle only (the block is symmetric; mirrored once at the end).
+                    for a in 0..LOCAL {
+                        let wa = w * jac[a];
+                        if wa == 0.0 {
+                            continue;
+                        }
+                        for b in a..LOCAL {
+                            block.0[(a, b)] += wa * jac[b];
+                        }
+                        block.1[a] += wa * r;
+                    }
                     acc.cost += w * r * r;
                 }
                 acc
@@ -327,7 +370,15 @@ fn accumulate(
     let n = 3 + 3 * k + 5;
     let mut jtj = DMatrix::<f64>::zeros(n, n);
     let mut jtr = DVector::<f64>::zeros(n);
-    for (s, (b, g)) in acc.blocks.iter().enumerate() {
+    let mut blocks = acc.blocks;
+    for (b, _) in blocks.iter_mut() {
+        for a in 0..LOCAL {
+            for c in 0..a {
+                b[(a, c)] = b[(c, a)];
+            }
+        }
+    }
+    for (s, (b, g)) in blocks.iter().enumerate() {
         let idx: Vec<usize> = (0..3).chain(3 + 3 * s..6 + 3 * s).chain(3 + 3 * k..n).collect();
         for (a, &ia) in idx.iter().enumerate() {
             jtr[ia] += g[a];
@@ -342,6 +393,7 @@ fn accumulate(
 /// All residuals (NaN for invalid points), in grid order.
 fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> Vec<f64> {
     let st = prep(model, pivots);
+    let u = centre_dir(&model.centre);
     let p = profiles.p;
     let mut out = vec![f64::NAN; profiles.m * p];
     out.par_chunks_mut(p.max(1)).enumerate().for_each(|(i, row)| {
@@ -351,18 +403,34 @@ fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> 
             let j = i * p + jj;
             let (x, z) = (profiles.x[j], profiles.z[j]);
             if x.is_finite() && z.is_finite() {
-                *r = point_residual(s, ct, stt, x, z, &model.centre, model.radius).0;
+                *r = point_value(s, ct, stt, x, z, &model.centre, &u, model.radius);
             }
         }
     });
     out
 }
 
-/// Robust scale from a subsample (at most ~200k residuals) of the finite residuals.
-fn robust_scale(res: &[f64]) -> f64 {
-    let n_valid = res.iter().filter(|r| r.is_finite()).count();
-    let stride = (n_valid / 200_000).max(1);
-    let mut sample: Vec<f64> = res.iter().filter(|r| r.is_finite()).step_by(stride).map(|r| r.abs()).collect();
+/// Robust scale (1.4826 MAD) of the residuals of every `stride`-th profile, so that at most
+/// ~200k residuals are sorted whatever the scan size.
+fn robust_scale_sampled(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> f64 {
+    let n_valid_est = profiles.x.iter().step_by(97).filter(|v| v.is_finite()).count() * 97;
+    let stride = (n_valid_est / 200_000).max(1);
+    let st = prep(model, pivots);
+    let u = centre_dir(&model.centre);
+    let u = &u;
+    let p = profiles.p;
+    let mut sample: Vec<f64> = (0..profiles.m)
+        .into_par_iter()
+        .step_by(stride)
+        .flat_map_iter(|i| {
+            let s = &st[profiles.station[i]];
+            let (stt, ct) = profiles.theta[i].sin_cos();
+            (i * p..(i + 1) * p).filter_map(move |j| {
+                let (x, z) = (profiles.x[j], profiles.z[j]);
+                (x.is_finite() && z.is_finite()).then(|| point_value(s, ct, stt, x, z, &model.centre, u, model.radius).abs())
+            })
+        })
+        .collect();
     if sample.is_empty() {
         return 0.0;
     }
@@ -450,8 +518,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
     }
     let pivots: Vec<f64> = init.t_stage_laser.iter().map(|t| t[(0, 3)]).collect();
     let mut model = init.clone();
-    let mut res = residuals(profiles, &model, &pivots);
-    let mut scale = robust_scale(&res).max(1e-9);
+    let mut scale = robust_scale_sampled(profiles, &model, &pivots).max(1e-9);
     let mut lambda = 1e-4;
     let mut iterations = 0;
     let prior: Vec<f64> = (0..n_full)
@@ -504,7 +571,9 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             if trial_cost.is_finite() && trial_cost <= cost {
                 deviation += &step;
                 // Convergence on the predicted decrease relative to the cost.
-                small = (cost - trial_cost) <= 1e-10 * cost.max(1e-300);
+                // Converged when a step gains less than 1e-7 of the cost: the parameters then move
+                // by a small fraction of their standard deviations.
+                small = (cost - trial_cost) <= 1e-7 * cost.max(1e-300);
                 model = trial;
                 lambda = (lambda * 0.3).max(1e-10);
                 accepted = true;
@@ -512,12 +581,12 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             }
             lambda *= 10.0;
         }
-        res = residuals(profiles, &model, &pivots);
-        scale = robust_scale(&res).max(1e-9);
+        scale = robust_scale_sampled(profiles, &model, &pivots).max(1e-9);
         if !accepted || small {
             break;
         }
     }
+    let res = residuals(profiles, &model, &pivots);
     let (mut jtj, mut jtr_final, _) = accumulate(profiles, &model, &pivots, opts.robust, scale);
     add_prior(&mut jtj, &mut jtr_final, &deviation, scale);
     let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
@@ -572,6 +641,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
         n_points,
         n_inliers: n_in,
         iterations,
+        cost: wss,
         profile_rms,
     })
 }
@@ -579,6 +649,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
 /// Weighted cost only (no Jacobian): used to test LM trial steps cheaply.
 fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64], robust: Robust, scale: f64) -> ((), (), f64) {
     let st = prep(model, pivots);
+    let u = centre_dir(&model.centre);
     let p = profiles.p;
     let cost = (0..profiles.m)
         .into_par_iter()
@@ -589,7 +660,7 @@ fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: 
             for j in i * p..(i + 1) * p {
                 let (x, z) = (profiles.x[j], profiles.z[j]);
                 if x.is_finite() && z.is_finite() {
-                    let r = point_residual(s, ct, stt, x, z, &model.centre, model.radius).0;
+                    let r = point_value(s, ct, stt, x, z, &model.centre, &u, model.radius);
                     c += robust.weight(r, scale) * r * r;
                 }
             }
@@ -764,16 +835,76 @@ mod jacobian_check {
         let (x, z, theta) = (4.0, -60.0, 0.7);
         let (stt, ct) = f64::sin_cos(theta);
         let st = prep(&model, &pivots);
-        let (r0, j, _) = point_residual_3d(&st[0], ct, stt, x, z, &model.centre, model.radius);
+        let (r0, j, _, _, _) = point_residual_3d(&st[0], ct, stt, x, z, &model.centre, model.radius);
         for k in 0..LOCAL {
             let mut step = DVector::<f64>::zeros(LOCAL);
             let h = 1e-6;
             step[k] = h;
             let m2 = apply_step(&model, &pivots, &step);
             let st2 = prep(&m2, &pivots);
-            let (r1, _, _) = point_residual_3d(&st2[0], ct, stt, x, z, &m2.centre, m2.radius);
+            let (r1, _, _, _, _) = point_residual_3d(&st2[0], ct, stt, x, z, &m2.centre, m2.radius);
             let fd = (r1 - r0) / h;
             assert!((fd - j[k]).abs() < 1e-4 * (1.0 + fd.abs()), "param {k}: fd {fd} analytic {}", j[k]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod in_plane_jacobian_check {
+    use super::*;
+
+    #[test]
+    fn in_plane_rotation_derivative_matches_finite_differences() {
+        let mut t = Matrix4::identity();
+        let r = Rotation3::from_euler_angles(0.05, -0.04, 0.03);
+        t.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        t[(0, 3)] = 50.0;
+        t[(2, 3)] = 20.0;
+        let model = CylinderModel { t_stage_laser: vec![t], centre: [0.3, -0.2, 0.001, -0.002], radius: 25.0 };
+        let pivots = [50.0];
+        let (x, theta) = (9.0, 0.7);
+        let (stt, ct) = f64::sin_cos(theta);
+        let st = prep(&model, &pivots);
+        // A point 0.3 mm off the surface: the g' term is proportional to the residual.
+        let mut z = 0.0;
+        for _ in 0..50 {
+            let (f, _) = point_residual(&st[0], ct, stt, x, z, &model.centre, model.radius);
+            z -= (f - 0.3) * 0.9;
+        }
+        let (f0, j) = point_residual(&st[0], ct, stt, x, z, &model.centre, model.radius);
+        assert!((f0 - 0.3).abs() < 1e-3, "{f0}");
+        // Tilts about y_S and z_S (the roll about x_S, held in practice, also turns the surface
+        // normal, which the approximation leaves out).
+        for k in 1..3 {
+            let mut step = DVector::<f64>::zeros(LOCAL);
+            let h = 1e-6;
+            step[k] = h;
+            let m2 = apply_step(&model, &pivots, &step);
+            let (f1, _) = point_residual(&prep(&m2, &pivots)[0], ct, stt, x, z, &m2.centre, m2.radius);
+            let fd = (f1 - f0) / h;
+            assert!((fd - j[k]).abs() < 0.03 * fd.abs() + 1e-4, "omega {k}: fd {fd} analytic {}", j[k]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod value_check {
+    use super::*;
+
+    #[test]
+    fn value_only_residual_equals_the_full_one() {
+        let mut t = Matrix4::identity();
+        t.fixed_view_mut::<3, 3>(0, 0).copy_from(Rotation3::from_euler_angles(0.02, -0.05, 0.03).matrix());
+        t[(0, 3)] = 40.0;
+        t[(2, 3)] = 20.0;
+        let model = CylinderModel { t_stage_laser: vec![t], centre: [0.3, -0.2, 0.004, -0.002], radius: 25.0 };
+        let st = prep(&model, &[40.0]);
+        let u = centre_dir(&model.centre);
+        for (x, z, th) in [(3.0, -15.0, 0.3), (-12.0, -21.0, 2.0), (20.0, -33.0, 4.5)] {
+            let (stt, ct) = f64::sin_cos(th);
+            let full = point_residual(&st[0], ct, stt, x, z, &model.centre, model.radius).0;
+            let fast = point_value(&st[0], ct, stt, x, z, &model.centre, &u, model.radius);
+            assert!((full - fast).abs() < 1e-12, "{full} vs {fast}");
         }
     }
 }

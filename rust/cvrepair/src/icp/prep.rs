@@ -1,0 +1,107 @@
+//! Cloud preparation for ICP: sample spacing, pyramid levels, target normals.
+//!
+//! All lengths are in the cloud's own units (mm in cvrepair, metres for foreign data); nothing
+//! here assumes a scale, which is what makes the ICP defaults scale-free.
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::knn::KdTree;
+
+/// Typical distance between neighbouring samples of a surface cloud: the median nearest-neighbour
+/// distance.
+///
+/// Clouds of up to 40 000 points are measured whole. Larger clouds are measured on four local
+/// patches of full density (the 10 000 points nearest to four seeds spread through the input
+/// order), probing only the inner quarter of each patch so that no probe sits at the patch edge.
+/// Unlike a random subset, a patch keeps the true local density, so the answer does not depend on
+/// whether the cloud is a regular scan grid or scattered samples. Errors for fewer than 2 points
+/// or when every point coincides.
+pub fn spacing(points: &[[f64; 3]]) -> Result<f64> {
+    let n = points.len();
+    if n < 2 {
+        return Err(Error::input(format!("cloud has {n} point(s); at least 2 are needed to measure its spacing")));
+    }
+    const WHOLE: usize = 40_000;
+    const PATCH: usize = 10_000;
+    let mut nn: Vec<f64> = Vec::new();
+    if n <= WHOLE {
+        let tree = KdTree::new(points)?;
+        let stride = (n / 4000).max(1);
+        let probes: Vec<[f64; 3]> = points.iter().step_by(stride).copied().collect();
+        let (_, d) = tree.knn_batch(&probes, 2)?;
+        nn.extend(d.chunks(2).map(|c| c[1]));
+    } else {
+        for s in 0..4 {
+            let seed = points[n * s / 4 + n / 8];
+            let mut order: Vec<(f64, usize)> = points
+                .par_iter()
+                .enumerate()
+                .map(|(i, p)| ((p[0] - seed[0]).powi(2) + (p[1] - seed[1]).powi(2) + (p[2] - seed[2]).powi(2), i))
+                .collect();
+            order.select_nth_unstable_by(PATCH, |a, b| a.0.total_cmp(&b.0));
+            order.truncate(PATCH);
+            order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            let patch: Vec<[f64; 3]> = order.iter().map(|&(_, i)| points[i]).collect();
+            let tree = KdTree::new(&patch)?;
+            let (_, d) = tree.knn_batch(&patch[..PATCH / 4], 2)?;
+            nn.extend(d.chunks(2).map(|c| c[1]));
+        }
+    }
+    nn.retain(|v| *v > 0.0);
+    if nn.is_empty() {
+        return Err(Error::input("cloud: all points coincide; cannot measure a spacing"));
+    }
+    let mid = nn.len() / 2;
+    nn.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    Ok(nn[mid])
+}
+
+/// Indices of the source points of one pyramid level: one representative per voxel of edge
+/// `voxel` ([`crate::filters::voxel_downsample`]), or all points when `voxel <= 0`.
+pub fn level_indices(points: &[[f64; 3]], voxel: f64) -> Result<Vec<usize>> {
+    if !(voxel > 0.0) {
+        return Ok((0..points.len()).collect());
+    }
+    crate::filters::voxel_downsample(points, voxel)
+}
+
+/// Unit normals of a target cloud by k-NN PCA ([`crate::filters::estimate_normals`]); their sign
+/// does not matter to point-to-plane residuals, so they are oriented toward an arbitrary
+/// viewpoint far above the cloud.
+pub fn target_normals(points: &[[f64; 3]], k: usize) -> Result<Vec<[f64; 3]>> {
+    let k = k.clamp(3, points.len().max(3));
+    let (normals, _) = crate::filters::estimate_normals(points, k, crate::filters::Viewpoints::Single([0.0, 0.0, 1e12]))?;
+    Ok(normals)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(n: usize, h: f64) -> Vec<[f64; 3]> {
+        let mut v = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                v.push([i as f64 * h, j as f64 * h, 0.0]);
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn spacing_of_a_grid_is_its_pitch() {
+        let h = spacing(&grid(50, 0.25)).unwrap();
+        assert!((h - 0.25).abs() < 1e-12, "{h}");
+        // The patch path of large clouds gives the same answer.
+        let h = spacing(&grid(500, 0.1)).unwrap();
+        assert!((h - 0.1).abs() < 1e-9, "{h}");
+    }
+
+    #[test]
+    fn level_indices_keep_one_point_per_voxel() {
+        let pts = vec![[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.0, 0.0]];
+        assert_eq!(level_indices(&pts, 1.0).unwrap().len(), 2);
+        assert_eq!(level_indices(&pts, 0.0).unwrap().len(), 3);
+    }
+}
