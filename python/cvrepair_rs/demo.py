@@ -199,16 +199,18 @@ def _handeye_rms(he: dict[str, Any]) -> float:
 
 
 def _first_plan(ctx: dict[str, Any]) -> str:
-    """The plan of the first repair pass from the inspection (``defects.json``), written as the
-    planner's files (toolpath.json, G-code, CSV) for the user; the loop replans every iteration."""
+    """The plan of the whole repair from the inspection (``defects.json`` and the defects'
+    points), written as the planner's files (toolpath.json, G-code, CSV) for the user; the loop
+    then replans layer by layer from each rescan."""
     plan = _stage_module("cvrepair_rs.plan", "plan")
-    tp = plan.plan(ctx["inspection"].to_json(), ctx["handeye"], ctx["cad"], params=ctx["cfg"].plan)
+    insp = ctx["inspection"]
+    idx = [np.asarray(ix) for ix, d in zip(insp.defect_points, insp.defects) if d["kind"] == "excess"]
+    pts = np.asarray(insp.cloud.points)[np.concatenate(idx)] if idx else np.zeros((0, 3))
+    tp = plan.plan(insp.to_json(), ctx["handeye"], ctx["cad"], params=ctx["cfg"].plan, defect_points=pts,
+                   calibration=ctx["calibration"])
     tp.write(ctx["out"] / "plan")
     ctx["first_toolpath"] = tp
-    js = tp.to_json()
-    n = len(js.get("passes", []))
-    ct = js.get("cycle_time_s")
-    return f"{n} passes" + (f", cycle time {ct:.1f} s" if isinstance(ct, (int, float)) else "")
+    return f"{len(tp.passes)} passes, cycle time {tp.cycle_time_s:.1f} s"
 
 
 def _repair_loop(ctx: dict[str, Any]) -> str:
@@ -227,8 +229,10 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
     insp0 = ctx["inspection"]
     ident = _stage_module("cvrepair_rs.identify", "identify")
 
+    mounting = np.asarray(insp0.registration["T_stage_part0"], float)
+
     def measure(scan: Any) -> tuple[np.ndarray, np.ndarray]:
-        insp = ident.identify(scan, ctx["calibration"], ctx["cad"], params=cfg.identify)
+        insp = ident.identify(scan, ctx["calibration"], ctx["cad"], params=cfg.identify, mounting=mounting)
         return _cloud_deviation(insp)
 
     def rescan() -> Any:
@@ -286,41 +290,37 @@ def _cloud_deviation(insp: Any) -> tuple[np.ndarray, np.ndarray]:
 def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     """Adapter from the planner's height-field entry point to the loop's :class:`PlanOutcome`."""
     plan = _stage_module("cvrepair_rs.plan", "plan")
-    from cvrepair_rs import repair_loop as rl
+    from cvrepair_rs import _native
+    from cvrepair_rs.io import native_mesh
 
-    if not hasattr(plan, "plan_height_field"):
-        raise CvRepairError("cvrepair_rs.plan has no plan_height_field(); the repair loop needs to plan from a height field")
+    cad_native = native_mesh(ctx["cad"])
+    x_range = (float(np.min(ctx["cad"].vertices[:, 0])), float(np.max(ctx["cad"].vertices[:, 0])))
+    T_rt = np.asarray(ctx["handeye"]["T_robot_table"], float)
+    T_ts = np.asarray(ctx["calibration"]["T_table_stage"], float)
+    T_sp = np.asarray(ctx["inspection"].registration["T_stage_part0"], float)
 
-    def planner(grid: rl.Grid, nominal_radius: np.ndarray, excess: np.ndarray) -> rl.PlanOutcome:
-        tp = plan.plan_height_field(grid_phi=(0.0, grid.dphi, grid.n_phi), grid_x=(grid.x0, grid.dx, grid.n_x),
-                                    nominal_radius=nominal_radius, excess=excess, handeye=ctx["handeye"],
-                                    cad_mesh=ctx["cad"], params=ctx["cfg"].plan)
-        return _outcome_from_toolpath(tp)
+    def planner(grid: Any, nominal_radius: np.ndarray, excess: np.ndarray) -> Any:
+        hf = plan.HeightFieldInput(grid.phi0, grid.dphi, grid.x0, grid.dx, np.ascontiguousarray(nominal_radius),
+                                   np.ascontiguousarray(excess))
+        tp = plan.plan_height_field(hf, cad_mesh=cad_native, cad_x_range_mm=x_range, T_robot_table=T_rt,
+                                    T_table_stage=T_ts, T_stage_part0=T_sp, params=ctx["cfg"].plan)
+        return _outcome_from_toolpath(tp, _native)
 
     return planner
 
 
-def _outcome_from_toolpath(tp: Any) -> Any:
-    from cvrepair_rs import _native
+def _outcome_from_toolpath(tp: Any, native: Any) -> Any:
     from cvrepair_rs import repair_loop as rl
 
-    js = tp.to_json()
-    cut = js["cutter"]
-    cutter = _native.Cutter(str(cut["type"]), float(cut["radius_mm"]), float(cut.get("flute_length_mm", 4 * cut["radius_mm"])))
+    prm = tp.params
+    cutter = native.Cutter(prm.cutter_kind, prm.cutter_radius_mm, prm.flute_length_mm)
     passes = []
-    robot = js.get("robot", {}).get("passes") or js.get("passes_robot")
-    if robot is None:
-        raise CvRepairError("toolpath.json has no robot-frame passes; the loop commands the robot in its own frame")
-    for p, r in zip(js["passes"], robot):
-        pts_P = np.asarray(p["points_mm"], dtype=np.float64)
-        ax_P = np.asarray(p["tool_axes"], dtype=np.float64)
-        passes.append(rl.LoopPass(int(p["layer"]), int(p.get("line", 0)), bool(p.get("finishing", False)), float(p["theta_rad"]),
-                                  pts_P, ax_P[0] if ax_P.ndim == 2 else ax_P,
-                                  np.asarray(r["points_mm"], dtype=np.float64), np.asarray(r["tool_axes"], dtype=np.float64),
-                                  np.asarray(p["feed_mm_min"], dtype=np.float64) if "feed_mm_min" in p else None,
-                                  float(js.get("spindle_rpm")) if js.get("spindle_rpm") else None))
-    ct = js.get("cycle_time_s", 0.0)
-    return rl.PlanOutcome(passes, cutter, float(ct) if isinstance(ct, (int, float)) else 0.0, js.get("checks", {}), tp)
+    for q in tp.passes:
+        passes.append(rl.LoopPass(int(q["layer"]), int(q["line"]), bool(q["finishing"]), float(q["theta_rad"]),
+                                  np.asarray(q["points_mm"], float), np.asarray(q["axis"], float),
+                                  np.asarray(q["points_R_mm"], float), np.asarray(q["axes_R"], float),
+                                  np.asarray(q["feed_mm_min"], float), float(prm.spindle_rpm)))
+    return rl.PlanOutcome(passes, cutter, float(tp.cycle_time_s), tp.checks, tp)
 
 
 def _paper_cut(ctx: dict[str, Any]) -> str:

@@ -80,25 +80,35 @@ class LoopParams(BaseModel):
 
 @dataclass(frozen=True)
 class Grid:
-    """A regular ``(phi, x)`` grid of the part frame: row j at ``phi = j * 2 pi / n_phi``
-    (periodic, about +x_P from +y_P), column i at ``x = x0 + i * dx``."""
+    """A regular ``(phi, x)`` grid of the part frame: row j at ``phi = phi0 + j * 2 pi / n_phi``
+    (periodic, about +x_P from +y_P; ``phi0`` a whole number of rows), column i at
+    ``x = x0 + i * dx``."""
 
     n_phi: int
     x0: float
     dx: float
     n_x: int
+    shift: int = 0  # phi0 = shift * dphi
 
     @property
     def dphi(self) -> float:
         return 2 * math.pi / self.n_phi
 
     @property
+    def phi0(self) -> float:
+        return self.shift * self.dphi
+
+    @property
     def phi(self) -> np.ndarray:
-        return np.arange(self.n_phi) * self.dphi
+        return self.phi0 + np.arange(self.n_phi) * self.dphi
 
     @property
     def x(self) -> np.ndarray:
         return self.x0 + np.arange(self.n_x) * self.dx
+
+    def rolled(self, shift: int) -> Grid:
+        """The same grid starting ``shift`` rows later (rows of arrays: ``np.roll(a, -shift, 0)``)."""
+        return Grid(self.n_phi, self.x0, self.dx, self.n_x, shift % self.n_phi)
 
     @staticmethod
     def covering(x_min: float, x_max: float, r_max: float, pitch: float) -> Grid:
@@ -110,7 +120,7 @@ class Grid:
 
     def cells_of(self, points_P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Row, column and validity of the cell nearest each part-frame point."""
-        phi = np.mod(np.arctan2(points_P[:, 2], points_P[:, 1]), 2 * math.pi)
+        phi = np.mod(np.arctan2(points_P[:, 2], points_P[:, 1]) - self.phi0, 2 * math.pi)
         j = np.rint(phi / self.dphi).astype(np.int64) % self.n_phi
         i = np.rint((points_P[:, 0] - self.x0) / self.dx).astype(np.int64)
         ok = (i >= 0) & (i < self.n_x)
@@ -271,9 +281,12 @@ class StockTruth:
     def from_meshes(part_mesh: Any, cad_mesh: Any, x_min: float, x_max: float, r_max: float,
                     resolution_mm: float) -> StockTruth:
         """Sample the as-manufactured part (defect included) and its CAD on a height field of
-        ``resolution_mm`` (arc at ``r_max`` and axial)."""
+        ``resolution_mm`` (arc at ``r_max`` and axial) over ``[x_min, x_max]`` less half a pitch
+        at each end (the end faces are not part of the turned surface)."""
         from cvrepair_rs.io import native_mesh
 
+        # Rays exactly in the end planes would graze the end faces: stay half a pitch inside.
+        x_min, x_max = x_min + 0.5 * resolution_mm, x_max - 0.5 * resolution_mm
         g = Grid.covering(x_min, x_max, r_max, resolution_mm)
         stock = _native.HeightField.from_mesh(native_mesh(part_mesh), x_min, x_max, g.n_phi, g.n_x, 2.0 * r_max)
         nominal = _native.HeightField.from_mesh(native_mesh(cad_mesh), x_min, x_max, g.n_phi, g.n_x, 2.0 * r_max).radii
@@ -626,15 +639,26 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
     - ``planner(grid, nominal_radius, excess)`` -> :class:`PlanOutcome` cutting ``excess``
       (mm above ``nominal_radius``) away;
     - ``mill(passes, cutter)`` -> per-pass records (the robot's real cut);
-    - ``nominal(grid)`` / ``region(grid)`` -> the CAD radius and the repair region on a grid.
+    - ``nominal(grid)`` / ``region(grid)`` -> the CAD radius and the repair region on a grid
+      whose rows start at phi = 0.
 
     ``first_measurement`` (points, deviation) skips the first rescan (the inspection scan).
     """
     p = params or LoopParams()
     say = progress or (lambda _msg: None)
-    grid = Grid.covering(x_range[0], x_range[1], r_max, p.plan_grid_mm)
+    grid0 = Grid.covering(x_range[0], x_range[1], r_max, p.plan_grid_mm)
+    reg0 = region(grid0)
+    if not reg0.any():
+        raise InputError("repair loop: the repair region is empty (no excess defect to repair)")
+    # Start the planning grid's rows half a turn away from the region's centre, so the region
+    # never straddles the seam at phi0 (a planner sees one contiguous patch).
+    rows = np.flatnonzero(reg0.any(axis=1))
+    ang = rows * grid0.dphi
+    centre = math.atan2(float(np.sin(ang).mean()), float(np.cos(ang).mean()))
+    shift = int(round((centre - math.pi) / grid0.dphi)) % grid0.n_phi
+    grid = grid0.rolled(shift)
+    nom, reg = np.roll(nominal(grid0), -shift, axis=0), np.roll(reg0, -shift, axis=0)
     pgrid = Grid.covering(x_range[0], x_range[1], r_max, p.prediction_resolution_mm)
-    nom, reg = nominal(grid), region(grid)
     pnom = nominal(pgrid)
     samples: list[tuple[float, float, float, int]] = []
     sample_iter: list[int] = []
