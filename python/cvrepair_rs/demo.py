@@ -291,6 +291,8 @@ def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     """Adapter from the planner's height-field entry point to the loop's :class:`PlanOutcome`."""
     plan = _stage_module("cvrepair_rs.plan", "plan")
     from cvrepair_rs import _native
+    from cvrepair_rs import repair_loop as rl
+    from cvrepair_rs.errors import PlanningError
     from cvrepair_rs.io import native_mesh
 
     cad_native = native_mesh(ctx["cad"])
@@ -302,8 +304,14 @@ def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     def planner(grid: Any, nominal_radius: np.ndarray, excess: np.ndarray) -> Any:
         hf = plan.HeightFieldInput(grid.phi0, grid.dphi, grid.x0, grid.dx, np.ascontiguousarray(nominal_radius),
                                    np.ascontiguousarray(excess))
-        tp = plan.plan_height_field(hf, cad_mesh=cad_native, cad_x_range_mm=x_range, T_robot_table=T_rt,
-                                    T_table_stage=T_ts, T_stage_part0=T_sp, params=ctx["cfg"].plan)
+        try:
+            tp = plan.plan_height_field(hf, cad_mesh=cad_native, cad_x_range_mm=x_range, T_robot_table=T_rt,
+                                        T_table_stage=T_ts, T_stage_part0=T_sp, params=ctx["cfg"].plan)
+        except PlanningError as exc:
+            if "nothing to cut" in str(exc):
+                prm = ctx["cfg"].plan
+                return rl.PlanOutcome([], _native.Cutter(prm.cutter_kind, prm.cutter_radius_mm, prm.flute_length_mm), 0.0)
+            raise
         return _outcome_from_toolpath(tp, _native)
 
     return planner

@@ -23,7 +23,9 @@ One iteration
    pass's chip section (volume removed per unit feed length).
 5. **Compensate.** Each pass is shifted deeper along its tool axis by
    ``gain * (b + c * A_pass)``, the under-cut model fitted on the previous rescans (below),
-   never below what the previous estimate supports and clamped to ``max_compensation_mm``.
+   held back by ``compensation_safety`` standard errors of the model, never deeper where the
+   pass meets no material (only shallower, if the robot was found to cut too deep), and clamped
+   to ``max_compensation_mm``.
 6. **Mill** through the robot's TRUE chain with its compliance (``cvrepair_rs.mill``).
 7. **Rescan** and estimate: for each pass, the under-cut is the median of (rescanned radius -
    predicted radius) over the cells it shaped, plus the compensation it was given; a robust
@@ -63,11 +65,13 @@ class LoopParams(BaseModel):
     measure_cell_mm: float = Field(1.5, gt=0, le=10, description="cell of the rescan's per-cell medians (a few scanner points each), mm")
     rescan_mesh_step_mm: float = Field(0.3, gt=0, le=5, description="pitch of the stock mesh the simulated scanner rescans, mm")
     first_pass_offset_mm: float = Field(0.5, ge=0, le=5, description="the first milling iteration stops this far above nominal (uncertainty margin), mm")
-    finish_margin_mm: float = Field(0.01, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
+    finish_margin_mm: float = Field(0.005, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
     compensation: bool = Field(True, description="correct each pass's depth by the under-cut model fitted on the rescans")
     compensation_gain: float = Field(1.0, gt=0, le=1, description="share of the predicted under-cut added to the command")
-    compensation_safety: float = Field(2.0, ge=0, le=10, description="the compensation is held back by this many standard errors of the under-cut model's prediction")
-    max_compensation_mm: float = Field(2.0, gt=0, le=10, description="largest depth correction applied to any pass, mm")
+    compensation_safety: float = Field(1.0, ge=0, le=10, description="the compensation is held back by this many standard errors of the under-cut model's prediction")
+    max_compensation_mm: float = Field(2.0, gt=0, le=10, description="largest depth correction (deeper or shallower) applied to any point, mm")
+    min_chip_mm2: float = Field(0.02, ge=0, description="points whose predicted chip is below this are never commanded deeper, mm^2")
+    air_lift_mm: float = Field(0.015, ge=0, le=1, description="points with no predicted chip are lifted this much above the target (tool-tilt rim allowance), mm")
     min_estimation_depth_mm: float = Field(0.15, ge=0, description="a cell enters the under-cut estimate only where the plan removes more than this (and 1.5 b + 0.05), mm")
     segment_mm: float = Field(3.0, gt=0, le=50, description="passes are split into segments this long for prediction, estimation and compensation, mm")
     min_layer_depth_mm: float = Field(0.25, ge=0, description="a roughing layer that would remove less than this is skipped for the next layer, mm")
@@ -310,9 +314,14 @@ class StockTruth:
         r = self.stock.radii
         d = r - self.nominal
         remaining = self.excess_volume_mm3()
+        jg, ig = np.unravel_index(int(np.argmin(d)), d.shape)
+        je, ie = np.unravel_index(int(np.argmax(d)), d.shape)
+        th, x = self.stock.theta, self.stock.x
         return {
             "true_max_excess_mm": float(max(d.max(), 0.0)),
+            "true_max_excess_at_x_phi": [float(x[ie]), float(th[je])],
             "true_max_gouge_mm": float(max(-d.min(), 0.0)),
+            "true_max_gouge_at_x_phi": [float(x[ig]), float(th[jg])],
             "true_remaining_excess_mm3": remaining,
             "true_removed_fraction": float(1.0 - remaining / self.initial_excess_mm3),
         }
@@ -555,6 +564,8 @@ class IterationRecord:
     measurement_bias_mm: float | None = None
     true_max_excess_mm: float | None = None
     true_max_gouge_mm: float | None = None
+    true_max_gouge_at_x_phi: list[float] | None = None
+    true_max_excess_at_x_phi: list[float] | None = None
     true_remaining_excess_mm3: float | None = None
     true_removed_fraction: float | None = None
     wall_time_s: float = 0.0
@@ -762,10 +773,14 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
             target_excess = np.where(reg, np.maximum(field_m.smoothed - offset, 0.0), 0.0)
         say(f"iteration {it + 1}: plan (target nominal + {offset:.3f} mm)")
         outcome = planner(grid, nom + offset, target_excess)
-        cutter_radius = float(outcome.cutter.radius_mm)
         if not outcome.passes:
-            reason = "the planner found nothing to cut"
+            within = rec.measured_max_excess_mm <= p.tolerance_mm
+            converged = within
+            reason = ("the planner found nothing more to cut" + (f"; measured excess {rec.measured_max_excess_mm:.3f} mm is within "
+                      f"the tolerance, residual {field_m.residual_mm3:.1f} mm^3" if within else ""))
+            rec.wall_time_s = time.perf_counter() - t0
             break
+        cutter_radius = float(outcome.cutter.radius_mm)
         # Layer by layer, as the paper mills: only the plan's first layer is cut before the next
         # rescan, so every pass meets the stock that was measured (its chip is predictable and
         # its under-cut observable) and the next layer is planned on what is really there.
@@ -794,11 +809,18 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
             if p.compensation and samples:
                 # Held back by the model's own scatter: a compensation that is too small leaves
                 # material for the next rescan to see; one that is too large gouges.
-                u_pred = model.predict(prediction.point_chip_mm2[k], np.asarray(ps.points_P)[:, 0])
-                c = np.clip(p.compensation_gain * u_pred - p.compensation_safety * model.standard_error_mm,
-                            0.0, p.max_compensation_mm)
+                chip = prediction.point_chip_mm2[k]
+                u_pred = model.predict(chip, np.asarray(ps.points_P)[:, 0])
+                c = p.compensation_gain * u_pred - p.compensation_safety * model.standard_error_mm
+                # Where the pass meets no material (it runs over a surface already at the
+                # target) a deeper command buys nothing and risks a gouge: only ever raise there.
+                # It is lifted by ``air_lift_mm`` there too: the rim of a slightly tilted flat end
+                # mill (an eye-to-hand rotation error) dips below its centre, and it would do so
+                # on the finished surface around the repair, where the lines run out.
+                c = np.where(chip < p.min_chip_mm2, np.minimum(c, 0.0) - p.air_lift_mm, c)
+                c = np.clip(c, -p.max_compensation_mm, p.max_compensation_mm)
             comp_pts.append(c)
-            commanded.append(_shift_pass(ps, c) if c.any() else ps)
+            commanded.append(_shift_pass(ps, c) if np.any(c != 0.0) else ps)
         seg_comp = np.concatenate([0.5 * (c[:-1] + c[1:]) for c in comp_pts]) if comp_pts else np.zeros(0)
         comp = [float(c.mean()) if c.size else 0.0 for c in comp_pts]
         say(f"iteration {it + 1}: mill {len(commanded)} passes")

@@ -1,0 +1,78 @@
+"""The whole repair loop on the simulated paper cell, against the simulator's truth: at least
+99 % of the defect volume removed, no more than 0.1 mm of excess left anywhere, no gouge deeper
+than 0.02 mm; plus the report it writes, checked in a real headless browser."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cvrepair_rs import repair_loop as rl
+from cvrepair_rs.config import config_from_dict
+
+# Finer finishing scallops than the planner's default (a coverage tolerance of 0.03 mm instead
+# of 0.05 mm): the 99 % goal leaves an average of about 0.013 mm over the lump's footprint.
+TEST_CONFIG = {"plan": {"coverage_tol_mm": 0.03}, "loop": {"finish_margin_mm": 0.01}}
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    from cvrepair_rs.demo import run_demo
+
+    out = tmp_path_factory.mktemp("demo")
+    return run_demo(out, scene="paper", seed=0, config=config_from_dict(TEST_CONFIG))
+
+
+def test_loop_removes_the_defect_without_gouging(demo_run) -> None:
+    loop = demo_run.summary["loop"]
+    fin = loop["final"]
+    assert loop["converged"], loop["reason"]
+    assert fin["true_removed_fraction"] >= 0.99, fin
+    assert fin["true_max_excess_mm"] <= 0.1, fin
+    assert fin["true_max_gouge_mm"] <= 0.02, fin
+    # Every iteration is recorded, with what the loop measured beside the truth; the measured
+    # residual tracks the true one.
+    its = loop["iterations"]
+    assert its[0]["iteration"] == 0 and its[0]["true_removed_fraction"] == 0.0
+    assert all(it["true_max_gouge_mm"] <= 0.02 for it in its)
+    last = its[-1]
+    assert last["measured_max_excess_mm"] <= demo_run.summary["tolerance_mm"]
+    assert abs(last["measured_max_excess_mm"] - last["true_max_excess_mm"]) < 0.05
+
+
+def test_summary_holds_the_papers_figures(demo_run) -> None:
+    s = json.loads(demo_run.summary_path.read_text())
+    pc = s["paper_comparison"]
+    assert pc["cut_achieved_width_mm"]["value"] == pytest.approx(5.56, abs=0.06)
+    assert pc["cut_achieved_depth_mm"]["value"] == pytest.approx(3.48, abs=0.03)
+    truth = s["calibration_truth"]
+    assert pc["d_rc_mm"]["value"] == pytest.approx(truth["d_rc_mm"], abs=0.01)
+    assert pc["E_s_radius_mm"]["value"] == pytest.approx(truth["radius_mm"], abs=0.02)
+    assert pc["deviation_after_mm"]["value"] < 0.25 * pc["deviation_before_mm"]["value"]
+    assert s["timings_s"]["total"] > 0 and math.isfinite(s["loop"]["cycle_time_s"])
+
+
+def test_report_loads_in_a_browser_with_every_figure(demo_run, tmp_path) -> None:
+    from cvrepair_rs import report as rep
+
+    if rep.find_chromium() is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium); browser check skipped")
+    seen = rep.browser_check(demo_run.report, screenshot_path=tmp_path / "report.png")
+    assert seen["console"] == [], seen["console"]
+    assert seen["figures"] >= 10 and seen["figures_loaded"] == seen["figures"]
+    for key in ("calibration-fits", "centre-ellipse", "compensation", "defect", "markers", "path", "paper-cut",
+                "cut-rescan", "prediction", "loop-residual"):
+        assert f'id="fig-{key}"' in seen["dom"], key
+
+
+def test_undercut_fit_recovers_a_known_model() -> None:
+    rng = np.random.default_rng(3)
+    A = rng.uniform(0.0, 8.0, 300)
+    x = rng.uniform(30.0, 70.0, 300)
+    u = 0.12 + 0.001 * (x - 50.0) + 0.05 * A + rng.normal(0.0, 0.01, 300)
+    u[:10] += 0.5  # a few wild segments (a spike in the rescan) must not drag the fit
+    m = rl.fit_undercut([(a, xx, uu, 20) for a, xx, uu in zip(A, x, u)])
+    assert m.c_mm_per_mm2 == pytest.approx(0.05, abs=0.003)
+    assert m.predict(0.0, 50.0) == pytest.approx(0.12, abs=0.005)
+    assert m.g_per_mm == pytest.approx(0.001, abs=0.0003)
