@@ -11,9 +11,9 @@ import pytest
 from cvrepair_rs import repair_loop as rl
 from cvrepair_rs.config import config_from_dict
 
-# Finer finishing scallops than the planner's default (a coverage tolerance of 0.03 mm instead
-# of 0.05 mm): the 99 % goal leaves an average of about 0.013 mm over the lump's footprint.
-TEST_CONFIG = {"plan": {"coverage_tol_mm": 0.03}, "loop": {"finish_margin_mm": 0.01}}
+# Finer finishing scallops than the planner default (a coverage tolerance of 0.02 mm instead
+# of 0.05 mm): the 99 % goal leaves an average of about 0.013 mm over the lump footprint.
+TEST_CONFIG = {"plan": {"coverage_tol_mm": 0.02}, "loop": {"finish_margin_mm": 0.01}}
 
 
 @pytest.fixture(scope="module")

@@ -342,8 +342,12 @@ def _paper_cut(ctx: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------- summary
 
 def _summary(ctx: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
+    from cvrepair_rs.archive import read_scan
+
     calib = ctx["calibration"]
-    truth_cal = ctx["calib_scans"][0].truth or {}
+    # The simulator's truth, for the report's truth column only (no estimator reads it).
+    truth_cal = read_scan(ctx["files"]["calib_cross_section.h5"], load_truth=True).truth or {}
+    pipe_truth = read_scan(ctx["files"]["clay_lump.h5"], load_truth=True).truth or {}
     stations = calib.get("stations", [])
     es = [s["radius_mean_mm"] for s in stations]
     es_spread = [s["radius_spread_mm"] for s in stations]
@@ -370,7 +374,6 @@ def _summary(ctx: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
         "cut_achieved_depth_mm": {"value": cut.achieved_depth_mm, "std": None, "truth": None},
     }
     insp = ctx["inspection"]
-    pipe_truth = ctx["pipe_scan"].truth or {}
     return {
         "format": "cvrepair.demo-summary", "version": 1,
         "scene": ctx["scene"], "scene_description": SCENES[ctx["scene"]][2], "seed": ctx["seed"],
