@@ -441,7 +441,7 @@ fn transform_points<'py>(
 /// released.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (x, z, noise_mm, k_sigma = 4.0, floor_mm = 0.05, window = 4, max_index_span = 12))]
+#[pyo3(signature = (x, z, noise_mm, k_sigma = 4.5, floor_mm = 0.02, window = 6, max_index_span = 12, k_mixed = 2.5, min_radius_mm = 10.0))]
 fn spike_filter<'py>(
     py: Python<'py>,
     x: &Bound<'py, PyAny>,
@@ -451,8 +451,11 @@ fn spike_filter<'py>(
     floor_mm: f64,
     window: usize,
     max_index_span: usize,
+    k_mixed: f64,
+    min_radius_mm: f64,
 ) -> PyResult<Arr2<'py, bool>> {
-    let params = cvrepair::filters::SpikeParams { window, noise_mm, k_sigma, floor_mm, max_index_span };
+    let params =
+        cvrepair::filters::SpikeParams { window, noise_mm, k_sigma, k_mixed, floor_mm, min_radius_mm, max_index_span };
     let grid = Grid::new(x, z)?;
     let (m, p) = grid.shape();
     let keep = match &grid {

@@ -76,17 +76,31 @@ pub struct SpikeParams {
     pub window: usize,
     /// Standard deviation of the depth noise (include quantization, `q / sqrt(12)`), mm.
     pub noise_mm: f64,
-    /// Residual threshold in standard errors.
+    /// Support threshold of the isolated-spike test, in standard errors of the prediction.
     pub k_sigma: f64,
-    /// Depth residual always accepted, mm (covers model error of a line on curved surfaces).
+    /// Threshold of the mixed-pixel test (a point between two disagreeing sides), in standard
+    /// errors; lower than `k_sigma` because a point there has to be far from **both** sides.
+    pub k_mixed: f64,
+    /// Depth residual always accepted, mm (model error: faceting, float32 rounding).
     pub floor_mm: f64,
+    /// Smallest radius of curvature of the real surface in a profile, mm: bounds the bias of a
+    /// straight extrapolation from 2-3 points (a cylinder near its silhouette). 0 = no bound.
+    pub min_radius_mm: f64,
     /// Neighbours farther than this many columns from the point are ignored (dropout gaps).
     pub max_index_span: usize,
 }
 
 impl Default for SpikeParams {
     fn default() -> Self {
-        SpikeParams { window: 4, noise_mm: 0.05, k_sigma: 4.0, floor_mm: 0.05, max_index_span: 12 }
+        SpikeParams {
+            window: 6,
+            noise_mm: 0.05,
+            k_sigma: 4.5,
+            k_mixed: 2.5,
+            floor_mm: 0.02,
+            min_radius_mm: 10.0,
+            max_index_span: 12,
+        }
     }
 }
 
@@ -98,7 +112,13 @@ impl SpikeParams {
                 self.window
             )));
         }
-        for (name, v) in [("noise_mm", self.noise_mm), ("k_sigma", self.k_sigma), ("floor_mm", self.floor_mm)] {
+        for (name, v) in [
+            ("noise_mm", self.noise_mm),
+            ("k_sigma", self.k_sigma),
+            ("k_mixed", self.k_mixed),
+            ("floor_mm", self.floor_mm),
+            ("min_radius_mm", self.min_radius_mm),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::input(format!("{name} = {v}; expected a finite value >= 0")));
             }
@@ -119,178 +139,235 @@ impl SpikeParams {
 /// Largest supported [`SpikeParams::window`] (neighbours are gathered in a stack buffer).
 pub const MAX_WINDOW: usize = 32;
 
-/// Total-least-squares line of a few profile points (coordinates relative to the tested point).
-struct Line {
-    n: f64,
-    mean: (f64, f64),
-    /// Unit direction (along the points); the normal is `(-dir.1, dir.0)`.
-    dir: (f64, f64),
-    l_max: f64,
-    /// Sum of squared perpendicular residuals.
-    sse: f64,
+/// Residual bound (in noise standard deviations) for a side's points to count as one smooth
+/// surface (module docs, "support set").
+const FIT_K: f64 = 3.0;
+
+/// Smallest `|t_x|` of a side's direction used to turn perpendicular residuals into depths
+/// (a side seen almost edge-on, 87 degrees).
+const MIN_TX: f64 = 0.05;
+
+/// A side's curvature is used (parabola instead of line) when its t^2 coefficient exceeds this
+/// many standard errors.
+const CURVATURE_T: f64 = 2.5;
+
+/// One side's prediction of the tested point, in depth units (mm along z_L).
+#[derive(Debug, Clone, Copy)]
+struct SidePrediction {
+    /// Signed depth residual of the point (positive: the point lies toward +z_L, the scanner).
+    residual: f64,
+    /// Standard error of that residual in units of the noise: `sqrt(1 + h)` (h = leverage).
+    se: f64,
+    /// Bound of the curvature bias of a straight extrapolation (0 for a parabola), mm.
+    bias: f64,
+    /// Points in the support set.
+    n: usize,
 }
 
-impl Line {
-    /// `None` when the points coincide. One pass of raw sums is accurate here: coordinates are
-    /// relative to the tested point, so they are a few mm, not hundreds.
-    fn fit(points: &[(f64, f64)]) -> Option<Line> {
-        let n = points.len() as f64;
-        let (mut sx, mut sz, mut sxx, mut sxz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for p in points {
-            sx += p.0;
-            sz += p.1;
-            sxx += p.0 * p.0;
-            sxz += p.0 * p.1;
-            szz += p.1 * p.1;
-        }
-        let (mx, mz) = (sx / n, sz / n);
-        let a = (sxx - sx * mx).max(0.0);
-        let b = sxz - sx * mz;
-        let c = (szz - sz * mz).max(0.0);
-        let half = 0.5 * (a - c);
-        let root = (half * half + b * b).sqrt();
-        let l_max = 0.5 * (a + c) + root;
-        if l_max <= 1e-18 {
+/// Fit a side's points (relative to the tested point at the origin) with one smooth curve: a
+/// total-least-squares line, else (4 points or more) a parabola in the line's frame. `None`
+/// when neither explains every point within `max(FIT_K noise, floor)` in depth.
+fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+    let n = points.len();
+    if n < 2 {
+        return None;
+    }
+    let nf = n as f64;
+    let (mut mx, mut mz) = (0.0, 0.0);
+    for q in points {
+        mx += q.0;
+        mz += q.1;
+    }
+    mx /= nf;
+    mz /= nf;
+    let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
+    for q in points {
+        let (dx, dz) = (q.0 - mx, q.1 - mz);
+        a += dx * dx;
+        b += dx * dz;
+        c += dz * dz;
+    }
+    let half = 0.5 * (a - c);
+    let root = (half * half + b * b).sqrt();
+    let l_max = 0.5 * (a + c) + root;
+    if l_max <= 1e-18 {
+        return None;
+    }
+    let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
+    let norm = (u * u + v * v).sqrt();
+    let (tx, tz) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
+    // frame: t along the line, w across (normal (-tz, tx), its z component is tx)
+    let local = |q: (f64, f64)| {
+        let (dx, dz) = (q.0 - mx, q.1 - mz);
+        (tx * dx + tz * dz, -tz * dx + tx * dz)
+    };
+    let atx = tx.abs().max(MIN_TX);
+    let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
+    // perpendicular tolerance for the set's own points: depth tolerance seen across the line
+    let tol = (FIT_K * p.noise_mm).max(p.floor_mm) * atx;
+    let (tq, wq) = local((0.0, 0.0));
+    let mut max_w: f64 = 0.0;
+    for q in points {
+        max_w = max_w.max(local(*q).1.abs());
+    }
+    let line_fits = max_w <= tol;
+    let line = |bias: f64| {
+        let h = 1.0 / nf + tq * tq / l_max;
+        SidePrediction { residual: depth_sign * wq / atx, se: (1.0 + h).sqrt(), bias, n }
+    };
+    if n < 4 {
+        if !line_fits {
             return None;
         }
-        // eigenvector of l_max: (l_max - c, b) or (b, l_max - a), whichever is better conditioned
-        let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
-        let norm = (u * u + v * v).sqrt();
-        let dir = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
-        Some(Line { n, mean: (mx, mz), dir, l_max, sse: (0.5 * (a + c) - root).max(0.0) })
-    }
-
-    /// Coordinates of `q` in the line's frame: (along the line, across it) from the centroid.
-    fn local(&self, q: (f64, f64)) -> (f64, f64) {
-        let (dx, dz) = (q.0 - self.mean.0, q.1 - self.mean.1);
-        (self.dir.0 * dx + self.dir.1 * dz, -self.dir.1 * dx + self.dir.0 * dz)
-    }
-
-    /// Does the line support point `q`? The perpendicular residual is tested against the depth
-    /// noise seen across the line (`noise_mm * |n_z|`), with the line's extrapolation error, plus
-    /// `bias` (the curvature bias of a straight extrapolation, 0 if unknown), or the floor.
-    fn supports(&self, q: (f64, f64), p: &SpikeParams, bias: f64) -> bool {
-        let (d, r) = self.local(q);
-        let nz = self.dir.0.abs();
-        let ks = p.k_sigma * p.noise_mm * nz;
-        let noise2 = ks * ks * (1.0 + 1.0 / self.n + d * d / self.l_max);
-        let floor = p.floor_mm * nz;
-        r * r <= (noise2 + bias * bias).max(floor * floor)
-    }
-}
-
-/// Least-squares parabola `u = a + b t + c t^2` in a [`Line`]'s frame (t along, u across), for
-/// curved sides (a cylinder seen near its silhouette) where a line's extrapolation is biased.
-struct Parabola {
-    coef: Vector3<f64>,
-}
-
-impl Parabola {
-    fn fit(points: &[(f64, f64)], line: &Line) -> Option<Parabola> {
-        let mut xtx = Matrix3::zeros();
-        let mut xtu = Vector3::zeros();
-        for p in points {
-            let (t, u) = line.local(*p);
-            let row = Vector3::new(1.0, t, t * t);
-            xtx += row * row.transpose();
-            xtu += row * u;
+        // too few points to measure curvature: bound the bias of the line's prediction at q for
+        // a parabola w = t^2 / (2 R_min): sum_i weight_i (t_i - t_q)^2 / (2 R_min), with the
+        // hat weights of the prediction
+        let mut bias = 0.0;
+        if p.min_radius_mm > 0.0 {
+            let mut s = 0.0;
+            for q in points {
+                let ti = local(*q).0;
+                s += (1.0 / nf + tq * ti / l_max) * (ti - tq) * (ti - tq);
+            }
+            bias = s.abs() / (2.0 * p.min_radius_mm) / atx;
         }
-        Some(Parabola { coef: xtx.try_inverse()? * xtu })
+        return Some(line(bias));
     }
-
-    fn residual(&self, line: &Line, q: (f64, f64)) -> f64 {
-        let (t, u) = line.local(q);
-        (u - self.coef[0] - self.coef[1] * t - self.coef[2] * t * t).abs()
+    let mut xtx = Matrix3::zeros();
+    let mut xtw = Vector3::zeros();
+    for q in points {
+        let (t, w) = local(*q);
+        let row = Vector3::new(1.0, t, t * t);
+        xtx += row * row.transpose();
+        xtw += row * w;
     }
-
-    /// The parabola's prediction at `q` across the line: the bias of a straight extrapolation.
-    fn bias_at(&self, line: &Line, q: (f64, f64)) -> f64 {
-        let (t, _) = line.local(q);
-        self.coef[0] + self.coef[1] * t + self.coef[2] * t * t
-    }
-}
-
-/// Base consistency threshold `tau = max(k_sigma * noise_mm, floor_mm)`.
-fn base_threshold(p: &SpikeParams) -> f64 {
-    (p.k_sigma * p.noise_mm).max(p.floor_mm)
-}
-
-/// Does a set of neighbours (2 points or more, one smooth surface) support point `q`?
-///
-/// Its line decides. When the line misses and the set has 4 points or more that a parabola
-/// explains, the threshold is widened by the parabola's prediction at `q` (the curvature bias of
-/// extrapolating a line): on a curved side (a cylinder near its silhouette) that is the bias, on
-/// a flat side only noise (~2.5 sigma for 4 points), so the test barely loosens there.
-fn set_supports(points: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
-    Line::fit(points).is_some_and(|line| fitted_set_supports(points, &line, q, p))
-}
-
-/// [`set_supports`] with the set's line already fitted.
-fn fitted_set_supports(points: &[(f64, f64)], line: &Line, q: (f64, f64), p: &SpikeParams) -> bool {
-    if line.supports(q, p, 0.0) {
-        return true;
-    }
-    if points.len() < 4 {
-        return false;
-    }
-    let base = base_threshold(p);
-    match Parabola::fit(points, line) {
-        Some(par) if points.iter().all(|&o| par.residual(line, o) <= base) => {
-            line.supports(q, p, par.bias_at(line, q))
-        }
-        _ => false,
-    }
-}
-
-/// Grow a support set from `side[start]`, `side[start + 1]` outward: the next neighbour joins
-/// while the set so far supports it. Returns the set's size (the set is `buf[..size]`), its
-/// line when the whole rest was taken at once, and whether it took every remaining neighbour.
-fn grow(
-    side: &[(f64, f64)],
-    start: usize,
-    p: &SpikeParams,
-    buf: &mut [(f64, f64); MAX_WINDOW],
-) -> (usize, Option<Line>, bool) {
-    let rest = &side[start..];
-    buf[..rest.len()].copy_from_slice(rest);
-    let base = base_threshold(p);
-    // the sum of squared residuals bounds each one: a whole side on one line is settled by one
-    // fit (the usual case)
-    if let Some(line) = Line::fit(rest) {
-        if line.sse <= base * base {
-            return (rest.len(), Some(line), true);
-        }
-    }
-    let mut n = 2;
-    while n < rest.len() && set_supports(&buf[..n], rest[n], p) {
-        n += 1;
-    }
-    (n, None, n == rest.len())
-}
-
-/// Does this side (neighbours nearest first, relative to the tested point) support it?
-/// (module docs: the support set of a side)
-fn side_supports(side: &[(f64, f64)], p: &SpikeParams) -> bool {
-    if side.len() < 2 {
-        return false;
-    }
-    let origin = (0.0, 0.0);
-    let mut buf = [(0.0, 0.0); MAX_WINDOW];
-    let (n, line, whole) = grow(side, 0, p, &mut buf);
-    let first = match &line {
-        Some(l) => fitted_set_supports(&buf[..n], l, origin, p),
-        None => set_supports(&buf[..n], origin, p),
+    let Some(inv) = xtx.try_inverse() else {
+        return line_fits.then(|| line(0.0));
     };
-    if first {
-        return true;
+    let coef = inv * xtw;
+    let curve = |t: f64| coef[0] + coef[1] * t + coef[2] * t * t;
+    let x0 = Vector3::new(1.0, tq, tq * tq);
+    let quad_pred = curve(tq);
+    let se_c = p.noise_mm * atx * inv[(2, 2)].max(0.0).sqrt();
+    if line_fits {
+        // the line unless the curvature is significant (t statistic of the t^2 coefficient):
+        // a line extrapolates a flat side with half the standard error of a parabola, but a
+        // curved one (a cylinder's flank) with a bias
+        if !(coef[2].abs() > CURVATURE_T * se_c) {
+            return Some(line((quad_pred.abs()) / atx));
+        }
     }
-    if whole || side.len() < 3 {
+    // a real surface bends no tighter than 1 / min_radius (2 c is the parabola's curvature):
+    // a parabola bent through a step and the points beyond it is not one surface
+    if p.min_radius_mm > 0.0 && (2.0 * coef[2]).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
+        return line_fits.then(|| line(0.0));
+    }
+    for q in points {
+        let (t, w) = local(*q);
+        if (w - curve(t)).abs() > tol {
+            return line_fits.then(|| line(0.0));
+        }
+    }
+    let h = (x0.transpose() * inv * x0)[0].max(0.0);
+    Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n })
+}
+
+/// The support set of a side (neighbours nearest first, relative to the tested point) and its
+/// prediction: the whole side; else the side without its worst point (a spike or mixed pixel
+/// among the neighbours); else the longest run of nearest neighbours that is one surface (a
+/// step or an edge inside the window). `None` with fewer than 2 neighbours.
+fn side_prediction(side: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+    let n = side.len();
+    if n < 2 {
+        return None;
+    }
+    if let Some(f) = fit_side(side, p) {
+        return Some(f);
+    }
+    if n >= 3 {
+        // the worst point of the side's line (largest perpendicular residual)
+        let mut buf = [(0.0, 0.0); MAX_WINDOW];
+        let (mx, mz) = side.iter().fold((0.0, 0.0), |s, q| (s.0 + q.0, s.1 + q.1));
+        let (mx, mz) = (mx / n as f64, mz / n as f64);
+        let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
+        for q in side {
+            let (dx, dz) = (q.0 - mx, q.1 - mz);
+            a += dx * dx;
+            b += dx * dz;
+            c += dz * dz;
+        }
+        let half = 0.5 * (a - c);
+        let l_max = 0.5 * (a + c) + (half * half + b * b).sqrt();
+        let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
+        let norm = (u * u + v * v).sqrt().max(1e-300);
+        let (tx, tz) = (u / norm, v / norm);
+        let worst = side
+            .iter()
+            .enumerate()
+            .map(|(i, q)| (i, (-tz * (q.0 - mx) + tx * (q.1 - mz)).abs()))
+            .max_by(|x, y| x.1.total_cmp(&y.1))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        let mut m = 0;
+        for (i, q) in side.iter().enumerate() {
+            if i != worst {
+                buf[m] = *q;
+                m += 1;
+            }
+        }
+        if let Some(f) = fit_side(&buf[..m], p) {
+            return Some(f);
+        }
+    }
+    (2..n).rev().find_map(|s| fit_side(&side[..s], p))
+}
+
+/// Isolated-spike test: does the side's surface (its prediction, with the curvature bound of a
+/// straight extrapolation) explain the point?
+fn supported_by(f: &SidePrediction, p: &SpikeParams) -> bool {
+    f.residual.abs() <= (p.k_sigma * p.noise_mm * f.se).max(p.floor_mm) + f.bias
+}
+
+/// Mixed-pixel test, one side: is the point clearly off this side's surface?
+fn far_from(f: &SidePrediction, p: &SpikeParams) -> bool {
+    f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm)
+}
+
+/// Verdict on one point from its two sides' predictions (module docs).
+fn keep_point(left: Option<SidePrediction>, right: Option<SidePrediction>, p: &SpikeParams) -> bool {
+    let supports = |f: &SidePrediction| supported_by(f, p);
+    let far = |f: &SidePrediction| far_from(f, p);
+    match (left, right) {
+        (None, None) => false,
+        (Some(f), None) | (None, Some(f)) => supports(&f),
+        (Some(l), Some(r)) => {
+            let between = l.residual * r.residual < 0.0 && far(&l) && far(&r);
+            !between && (supports(&l) || supports(&r))
+        }
+    }
+}
+
+/// Bridge test for a point whose sides are both broken after their nearest neighbour (the
+/// middle of a hole floor seen by 3 pixels): is it on the chord of its two nearest neighbours?
+/// `l`, `r`: those neighbours relative to the point.
+fn bridge_supports(l: (f64, f64), r: (f64, f64), p: &SpikeParams) -> bool {
+    let (dx, dz) = (r.0 - l.0, r.1 - l.1);
+    let len = (dx * dx + dz * dz).sqrt();
+    if len <= 0.0 {
         return false;
     }
-    let (n, _, _) = grow(side, 1, p, &mut buf);
-    // only if the nearest neighbour really is the odd one out: otherwise the retry would just
-    // extrapolate the same surface from farther away, with a looser threshold
-    !set_supports(&buf[..n], side[0], p) && set_supports(&buf[..n], origin, p)
+    let (tx, tz) = (dx / len, dz / len);
+    // along-chord position of the point from l, in [0, len] when it lies between them
+    let along = -(tx * l.0 + tz * l.1);
+    if !(0.0..=len).contains(&along) {
+        return false;
+    }
+    let w = -tz * (-l.0) + tx * (-l.1);
+    let atx = tx.abs().max(MIN_TX);
+    let s = along / len;
+    let se = (1.0 + s * s + (1.0 - s) * (1.0 - s)).sqrt();
+    let bias = if p.min_radius_mm > 0.0 { along * (len - along) / (2.0 * p.min_radius_mm) } else { 0.0 };
+    (w / atx).abs() <= (p.k_sigma * p.noise_mm * se).max(p.floor_mm) + bias / atx
 }
 
 /// Keep mask of one profile (valid points in column order).
@@ -304,31 +381,40 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             pts.push((xv, zv));
         }
     }
-    let mut side = [(0.0, 0.0); MAX_WINDOW];
+    let mut left = [(0.0, 0.0); MAX_WINDOW];
+    let mut right = [(0.0, 0.0); MAX_WINDOW];
     for v in 0..pts.len() {
         let (j, q) = (cols[v], pts[v]);
         // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm
-        let mut n = 0;
+        let mut nl = 0;
         for u in (v.saturating_sub(p.window)..v).rev() {
             if j - cols[u] > p.max_index_span {
                 break;
             }
-            side[n] = (pts[u].0 - q.0, pts[u].1 - q.1);
-            n += 1;
+            left[nl] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            nl += 1;
         }
-        if side_supports(&side[..n], p) {
-            keep[j] = true;
-            continue;
+        let fl = side_prediction(&left[..nl], p);
+        // the usual case: the left side explains the point well inside the mixed-pixel band,
+        // so neither test can remove it and the right side is not needed
+        if let Some(f) = &fl {
+            if !far_from(f, p) && supported_by(f, p) {
+                keep[j] = true;
+                continue;
+            }
         }
-        n = 0;
+        let mut nr = 0;
         for u in v + 1..(v + 1 + p.window).min(pts.len()) {
             if cols[u] - j > p.max_index_span {
                 break;
             }
-            side[n] = (pts[u].0 - q.0, pts[u].1 - q.1);
-            n += 1;
+            right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            nr += 1;
         }
-        keep[j] = side_supports(&side[..n], p);
+        let fr = side_prediction(&right[..nr], p);
+        let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 2);
+        keep[j] = keep_point(fl, fr, p)
+            || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
     }
 }
 
