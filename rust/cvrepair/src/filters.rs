@@ -151,6 +151,9 @@ const MIN_TX: f64 = 0.05;
 /// many standard errors.
 const CURVATURE_T: f64 = 2.5;
 
+/// Neighbours per side in the two-sided (interpolating) fit.
+const UNION_PER_SIDE: usize = 4;
+
 /// One side's prediction of the tested point, in depth units (mm along z_L).
 #[derive(Debug, Clone, Copy)]
 struct SidePrediction {
@@ -285,38 +288,20 @@ fn side_prediction(side: &[(f64, f64)], p: &SpikeParams) -> Option<SidePredictio
         return Some(f);
     }
     if n >= 3 {
-        // the worst point of the side's line (largest perpendicular residual)
+        // one bad point among the neighbours (a spike, a mixed pixel): leave each out in turn,
+        // nearest first
         let mut buf = [(0.0, 0.0); MAX_WINDOW];
-        let (mx, mz) = side.iter().fold((0.0, 0.0), |s, q| (s.0 + q.0, s.1 + q.1));
-        let (mx, mz) = (mx / n as f64, mz / n as f64);
-        let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
-        for q in side {
-            let (dx, dz) = (q.0 - mx, q.1 - mz);
-            a += dx * dx;
-            b += dx * dz;
-            c += dz * dz;
-        }
-        let half = 0.5 * (a - c);
-        let l_max = 0.5 * (a + c) + (half * half + b * b).sqrt();
-        let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
-        let norm = (u * u + v * v).sqrt().max(1e-300);
-        let (tx, tz) = (u / norm, v / norm);
-        let worst = side
-            .iter()
-            .enumerate()
-            .map(|(i, q)| (i, (-tz * (q.0 - mx) + tx * (q.1 - mz)).abs()))
-            .max_by(|x, y| x.1.total_cmp(&y.1))
-            .map(|(i, _)| i)
-            .unwrap_or(0);
-        let mut m = 0;
-        for (i, q) in side.iter().enumerate() {
-            if i != worst {
-                buf[m] = *q;
-                m += 1;
+        for skip in 0..n {
+            let mut m = 0;
+            for (i, q) in side.iter().enumerate() {
+                if i != skip {
+                    buf[m] = *q;
+                    m += 1;
+                }
             }
-        }
-        if let Some(f) = fit_side(&buf[..m], p) {
-            return Some(f);
+            if let Some(f) = fit_side(&buf[..m], p) {
+                return Some(f);
+            }
         }
     }
     (2..n).rev().find_map(|s| fit_side(&side[..s], p))
@@ -394,6 +379,26 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             left[nl] = (pts[u].0 - q.0, pts[u].1 - q.1);
             nl += 1;
         }
+        let mut nr = 0;
+        for u in v + 1..(v + 1 + p.window).min(pts.len()) {
+            if cols[u] - j > p.max_index_span {
+                break;
+            }
+            right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            nr += 1;
+        }
+        // inside one smooth surface: interpolate from both sides at once (no extrapolation,
+        // no curvature bias); that fit alone decides
+        let (ul, ur) = (nl.min(UNION_PER_SIDE), nr.min(UNION_PER_SIDE));
+        if ul >= 2 && ur >= 2 {
+            let mut both = [(0.0, 0.0); 2 * UNION_PER_SIDE];
+            both[..ul].copy_from_slice(&left[..ul]);
+            both[ul..ul + ur].copy_from_slice(&right[..ur]);
+            if let Some(f) = fit_side(&both[..ul + ur], p) {
+                keep[j] = supported_by(&f, p);
+                continue;
+            }
+        }
         let fl = side_prediction(&left[..nl], p);
         // the usual case: the left side explains the point well inside the mixed-pixel band,
         // so neither test can remove it and the right side is not needed
@@ -402,14 +407,6 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
                 keep[j] = true;
                 continue;
             }
-        }
-        let mut nr = 0;
-        for u in v + 1..(v + 1 + p.window).min(pts.len()) {
-            if cols[u] - j > p.max_index_span {
-                break;
-            }
-            right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
-            nr += 1;
         }
         let fr = side_prediction(&right[..nr], p);
         let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 2);
