@@ -8,22 +8,40 @@
 //! last point before a step or an edge, lies on the local line of the points on at least one side.
 //!
 //! For profile point `q = (x_j, z_j)` (laser frame, mm), take the nearest `w` valid points on the
-//! left and the nearest `w` on the right (within `max_index_span` columns of `j`). Each side is
-//! fitted with a total-least-squares line (the principal axis of the side's points: centroid
-//! `m`, scatter `S = sum (p - m)(p - m)^T` with eigenvalues `l_max >= l_min`, direction `t` and
-//! normal `n`). The fit is *robust to one bad neighbour*: when the side's points do not all lie
-//! within the base threshold `tau = max(k_sigma * noise_mm, floor_mm)` of the full fit, each
-//! leave-one-out subset is fitted and the most consistent (smallest `l_min`) is used if it is
-//! consistent; an inconsistent side (one that straddles a step) gives no support.
+//! left and the nearest `w` on the right (within `max_index_span` columns of `j`), each side
+//! ordered nearest first.
 //!
-//! The side supports `q` when the perpendicular residual `r = |n . (q - m)|` satisfies
-//! `r <= max(k_sigma * noise_mm * sqrt(1 + 1/n_side + d^2 / l_max), floor_mm)`, where
-//! `d = t . (q - m)`: the square root is the standard error of a point extrapolated from a
-//! least-squares line (`sigma^2 (1/n + d^2/Sxx)`) combined with the noise of `q` itself, so the
-//! test keeps its false-rejection rate as `q` moves away from the side's centroid. A point is kept
-//! when at least one side supports it. A point with fewer than 2 valid neighbours on both sides
-//! cannot be verified and is removed (a lone return inside a dropout is almost always spurious).
+//! **Line test.** A set of neighbours is fitted with a total-least-squares line (the principal
+//! axis: centroid `m`, scatter eigenvalues `l_max >= l_min`, unit direction `t = (t_x, t_z)`,
+//! normal `n`). It supports a point `q` when the perpendicular residual `r = |n . (q - m)|`
+//! satisfies
+//! `r^2 <= max(s^2 (1 + 1/n_set + d^2 / l_max) + b^2, (floor_mm |t_x|)^2)`,
+//! with `d = t . (q - m)` and `s = k_sigma * noise_mm * |t_x|`. The scanner's noise (and its
+//! spikes) displace points in depth `z`; across a line of direction `t` a depth error `e` is a
+//! perpendicular error `e |n_z| = e |t_x|`, so every threshold is a depth threshold seen across
+//! the line (a steep line through a spike and its neighbour is held to the same depth tolerance as
+//! a flat one). `1 + 1/n + d^2/l_max` is the variance factor of a point extrapolated from a
+//! least-squares line plus the noise of `q` itself, so the test keeps its false-rejection rate as
+//! `q` moves away from the set. `b` is 0, except when the line fails on a set of 4 points or more
+//! that a parabola `u = a + b' s + c s^2` in the line's frame explains (every residual within
+//! `tau = max(k_sigma * noise_mm, floor_mm)`): then `b` is the parabola's prediction at `q`, the
+//! curvature bias of extrapolating a line (a cylinder near its silhouette); on a flat set it is
+//! only noise (~2.5 sigma for 4 points), so the test barely loosens there.
 //!
+//! **Support set of a side.** When the whole side lies on one line (sum of squared residuals
+//! `l_min <= tau^2`) it is the set. Otherwise the set grows from the two nearest neighbours
+//! outward while the set so far supports the next neighbour: the far points of a small feature (a
+//! hole bottom seen by three pixels) or beyond an edge do not silence the near ones. If that set
+//! stopped early and does not support `q`, the nearest neighbour may be the bad one (a spike
+//! beside a true point): the set is grown once more without it, provided it does not support that
+//! neighbour either (otherwise the retry would only extrapolate the same surface from farther).
+//!
+//! A point is kept when the support set of at least one side supports it. A point with fewer than
+//! 2 valid neighbours on both sides cannot be verified and is removed (a lone return inside a
+//! dropout is almost always spurious). Known limits: a hole bottom or ledge seen by 1-2 pixels is
+//! removed (it cannot be told from a spike), as can the last points before the silhouette of a
+//! strongly curved surface (grazing incidence, where curvature is not resolved by 4 noisy points).
+
 //! ## Statistical outliers ([`statistical_outliers`])
 //! `d_i` = mean distance of point i to its `k` nearest other points; with `mu`, `sigma` the mean
 //! and standard deviation of all `d_i`, point i is an outlier when `d_i > mu + std_ratio * sigma`.
@@ -58,26 +76,49 @@ pub struct SpikeParams {
     pub window: usize,
     /// Standard deviation of the depth noise (include quantization, `q / sqrt(12)`), mm.
     pub noise_mm: f64,
-    /// Residual threshold in standard errors.
+    /// Support threshold of the isolated-spike test, in standard errors of the prediction.
     pub k_sigma: f64,
-    /// Residual always accepted, mm (covers model error of a line on curved surfaces).
+    /// Threshold of the mixed-pixel test (a point between two disagreeing sides), in standard
+    /// errors; lower than `k_sigma` because a point there has to be far from **both** sides.
+    pub k_mixed: f64,
+    /// Depth residual always accepted, mm (model error: faceting, float32 rounding).
     pub floor_mm: f64,
+    /// Smallest radius of curvature of the real surface in a profile, mm: bounds the bias of a
+    /// straight extrapolation from 2-3 points (a cylinder near its silhouette). 0 = no bound.
+    pub min_radius_mm: f64,
     /// Neighbours farther than this many columns from the point are ignored (dropout gaps).
     pub max_index_span: usize,
 }
 
 impl Default for SpikeParams {
     fn default() -> Self {
-        SpikeParams { window: 4, noise_mm: 0.05, k_sigma: 4.0, floor_mm: 0.05, max_index_span: 12 }
+        SpikeParams {
+            window: 6,
+            noise_mm: 0.05,
+            k_sigma: 4.5,
+            k_mixed: 2.5,
+            floor_mm: 0.02,
+            min_radius_mm: 10.0,
+            max_index_span: 12,
+        }
     }
 }
 
 impl SpikeParams {
     fn validate(&self) -> Result<()> {
-        if self.window < 2 {
-            return Err(Error::input(format!("window = {}; expected >= 2 neighbours per side", self.window)));
+        if !(2..=MAX_WINDOW).contains(&self.window) {
+            return Err(Error::input(format!(
+                "window = {}; expected 2..={MAX_WINDOW} neighbours per side",
+                self.window
+            )));
         }
-        for (name, v) in [("noise_mm", self.noise_mm), ("k_sigma", self.k_sigma), ("floor_mm", self.floor_mm)] {
+        for (name, v) in [
+            ("noise_mm", self.noise_mm),
+            ("k_sigma", self.k_sigma),
+            ("k_mixed", self.k_mixed),
+            ("floor_mm", self.floor_mm),
+            ("min_radius_mm", self.min_radius_mm),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::input(format!("{name} = {v}; expected a finite value >= 0")));
             }
@@ -95,103 +136,223 @@ impl SpikeParams {
     }
 }
 
-/// Running sums of 2-D points, so leave-one-out fits are a subtraction away.
-#[derive(Clone, Copy, Default)]
-struct Sums {
-    n: f64,
-    x: f64,
-    z: f64,
-    xx: f64,
-    xz: f64,
-    zz: f64,
+/// Largest supported [`SpikeParams::window`] (neighbours are gathered in a stack buffer).
+pub const MAX_WINDOW: usize = 32;
+
+/// Residual bound (in noise standard deviations) for a side's points to count as one smooth
+/// surface (module docs, "support set").
+const FIT_K: f64 = 3.0;
+
+/// Smallest `|t_x|` of a side's direction used to turn perpendicular residuals into depths
+/// (a side seen almost edge-on, 87 degrees).
+const MIN_TX: f64 = 0.05;
+
+/// A side's curvature is used (parabola instead of line) when its t^2 coefficient exceeds this
+/// many standard errors.
+const CURVATURE_T: f64 = 2.5;
+
+/// Neighbours per side in the two-sided (interpolating) fit.
+const UNION_PER_SIDE: usize = 4;
+
+/// One side's prediction of the tested point, in depth units (mm along z_L).
+#[derive(Debug, Clone, Copy)]
+struct SidePrediction {
+    /// Signed depth residual of the point (positive: the point lies toward +z_L, the scanner).
+    residual: f64,
+    /// Standard error of that residual in units of the noise: `sqrt(1 + h)` (h = leverage).
+    se: f64,
+    /// Bound of the curvature bias of a straight extrapolation (0 for a parabola), mm.
+    bias: f64,
+    /// Points in the support set.
+    n: usize,
 }
 
-impl Sums {
-    fn add(&mut self, p: (f64, f64), sign: f64) {
-        self.n += sign;
-        self.x += sign * p.0;
-        self.z += sign * p.1;
-        self.xx += sign * p.0 * p.0;
-        self.xz += sign * p.0 * p.1;
-        self.zz += sign * p.1 * p.1;
+/// Fit a side's points (relative to the tested point at the origin) with one smooth curve: a
+/// total-least-squares line, else (4 points or more) a parabola in the line's frame. `None`
+/// when neither explains every point within `max(FIT_K noise, floor)` in depth.
+fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+    let n = points.len();
+    if n < 2 {
+        return None;
     }
+    let nf = n as f64;
+    let (mut mx, mut mz) = (0.0, 0.0);
+    for q in points {
+        mx += q.0;
+        mz += q.1;
+    }
+    mx /= nf;
+    mz /= nf;
+    let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
+    for q in points {
+        let (dx, dz) = (q.0 - mx, q.1 - mz);
+        a += dx * dx;
+        b += dx * dz;
+        c += dz * dz;
+    }
+    let half = 0.5 * (a - c);
+    let root = (half * half + b * b).sqrt();
+    let l_max = 0.5 * (a + c) + root;
+    if l_max <= 1e-18 {
+        return None;
+    }
+    let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
+    let norm = (u * u + v * v).sqrt();
+    let (tx, tz) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
+    // frame: t along the line, w across (normal (-tz, tx), its z component is tx)
+    let local = |q: (f64, f64)| {
+        let (dx, dz) = (q.0 - mx, q.1 - mz);
+        (tx * dx + tz * dz, -tz * dx + tx * dz)
+    };
+    let atx = tx.abs().max(MIN_TX);
+    let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
+    // perpendicular tolerance for the set's own points: depth tolerance seen across the line
+    let tol = (FIT_K * p.noise_mm).max(p.floor_mm) * atx;
+    let (tq, wq) = local((0.0, 0.0));
+    let mut max_w: f64 = 0.0;
+    for q in points {
+        max_w = max_w.max(local(*q).1.abs());
+    }
+    let line_fits = max_w <= tol;
+    let line = |bias: f64| {
+        let h = 1.0 / nf + tq * tq / l_max;
+        SidePrediction { residual: depth_sign * wq / atx, se: (1.0 + h).sqrt(), bias, n }
+    };
+    if n < 4 {
+        if !line_fits {
+            return None;
+        }
+        // too few points to measure curvature: bound the bias of the line's prediction at q for
+        // a parabola w = t^2 / (2 R_min): sum_i weight_i (t_i - t_q)^2 / (2 R_min), with the
+        // hat weights of the prediction
+        let mut bias = 0.0;
+        if p.min_radius_mm > 0.0 {
+            let mut s = 0.0;
+            for q in points {
+                let ti = local(*q).0;
+                s += (1.0 / nf + tq * ti / l_max) * (ti - tq) * (ti - tq);
+            }
+            bias = s.abs() / (2.0 * p.min_radius_mm) / atx;
+        }
+        return Some(line(bias));
+    }
+    let mut xtx = Matrix3::zeros();
+    let mut xtw = Vector3::zeros();
+    for q in points {
+        let (t, w) = local(*q);
+        let row = Vector3::new(1.0, t, t * t);
+        xtx += row * row.transpose();
+        xtw += row * w;
+    }
+    let Some(inv) = xtx.try_inverse() else {
+        return line_fits.then(|| line(0.0));
+    };
+    let coef = inv * xtw;
+    let curve = |t: f64| coef[0] + coef[1] * t + coef[2] * t * t;
+    let x0 = Vector3::new(1.0, tq, tq * tq);
+    let quad_pred = curve(tq);
+    let se_c = p.noise_mm * atx * inv[(2, 2)].max(0.0).sqrt();
+    if line_fits {
+        // the line unless the curvature is significant (t statistic of the t^2 coefficient):
+        // a line extrapolates a flat side with half the standard error of a parabola, but a
+        // curved one (a cylinder's flank) with a bias
+        if !(coef[2].abs() > CURVATURE_T * se_c) {
+            return Some(line((quad_pred.abs()) / atx));
+        }
+    }
+    // a real surface bends no tighter than 1 / min_radius (2 c is the parabola's curvature):
+    // a parabola bent through a step and the points beyond it is not one surface
+    if p.min_radius_mm > 0.0 && (2.0 * coef[2]).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
+        return line_fits.then(|| line(0.0));
+    }
+    for q in points {
+        let (t, w) = local(*q);
+        if (w - curve(t)).abs() > tol {
+            return line_fits.then(|| line(0.0));
+        }
+    }
+    let h = (x0.transpose() * inv * x0)[0].max(0.0);
+    Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n })
 }
 
-/// Total-least-squares line of a few 2-D points.
-struct Line {
-    n: f64,
-    mean: (f64, f64),
-    dir: (f64, f64),
-    l_max: f64,
-    l_min: f64,
-}
-
-impl Line {
-    /// Fit from points directly (centred sums: accurate for coordinates of hundreds of mm).
-    fn fit(points: &[(f64, f64)], skip: Option<usize>, origin: (f64, f64)) -> Line {
-        let mut s = Sums::default();
-        for (i, p) in points.iter().enumerate() {
-            if Some(i) != skip {
-                s.add((p.0 - origin.0, p.1 - origin.1), 1.0);
+/// The support set of a side (neighbours nearest first, relative to the tested point) and its
+/// prediction: the whole side; else the side without its worst point (a spike or mixed pixel
+/// among the neighbours); else the longest run of nearest neighbours that is one surface (a
+/// step or an edge inside the window). `None` with fewer than 2 neighbours.
+fn side_prediction(side: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+    let n = side.len();
+    if n < 2 {
+        return None;
+    }
+    if let Some(f) = fit_side(side, p) {
+        return Some(f);
+    }
+    if n >= 3 {
+        // one bad point among the neighbours (a spike, a mixed pixel): leave each out in turn,
+        // nearest first
+        let mut buf = [(0.0, 0.0); MAX_WINDOW];
+        for skip in 0..n {
+            let mut m = 0;
+            for (i, q) in side.iter().enumerate() {
+                if i != skip {
+                    buf[m] = *q;
+                    m += 1;
+                }
+            }
+            if let Some(f) = fit_side(&buf[..m], p) {
+                return Some(f);
             }
         }
-        let (mx, mz) = (s.x / s.n, s.z / s.n);
-        let a = (s.xx - s.n * mx * mx).max(0.0);
-        let c = (s.zz - s.n * mz * mz).max(0.0);
-        let b = s.xz - s.n * mx * mz;
-        let half = 0.5 * (a - c);
-        let root = (half * half + b * b).sqrt();
-        let l_max = 0.5 * (a + c) + root;
-        let l_min = (0.5 * (a + c) - root).max(0.0);
-        // eigenvector of l_max: (b, l_max - a) or (l_max - c, b), whichever is better conditioned
-        let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
-        let norm = (u * u + v * v).sqrt();
-        let dir = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
-        Line { n: s.n, mean: (mx + origin.0, mz + origin.1), dir, l_max, l_min }
     }
+    (2..n).rev().find_map(|s| fit_side(&side[..s], p))
+}
 
-    /// (perpendicular residual, along-line offset) of `q`.
-    fn offsets(&self, q: (f64, f64)) -> (f64, f64) {
-        let (dx, dz) = (q.0 - self.mean.0, q.1 - self.mean.1);
-        ((-self.dir.1 * dx + self.dir.0 * dz).abs(), self.dir.0 * dx + self.dir.1 * dz)
-    }
+/// Isolated-spike test: does the side's surface (its prediction, with the curvature bound of a
+/// straight extrapolation) explain the point?
+fn supported_by(f: &SidePrediction, p: &SpikeParams) -> bool {
+    f.residual.abs() <= (p.k_sigma * p.noise_mm * f.se).max(p.floor_mm) + f.bias
+}
 
-    fn max_residual(&self, points: &[(f64, f64)], skip: Option<usize>) -> f64 {
-        points
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| Some(*i) != skip)
-            .map(|(_, p)| self.offsets(*p).0)
-            .fold(0.0, f64::max)
+/// Mixed-pixel test, one side: is the point clearly off this side's surface?
+fn far_from(f: &SidePrediction, p: &SpikeParams) -> bool {
+    f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm)
+}
+
+/// Verdict on one point from its two sides' predictions (module docs).
+fn keep_point(left: Option<SidePrediction>, right: Option<SidePrediction>, p: &SpikeParams) -> bool {
+    let supports = |f: &SidePrediction| supported_by(f, p);
+    let far = |f: &SidePrediction| far_from(f, p);
+    match (left, right) {
+        (None, None) => false,
+        (Some(f), None) | (None, Some(f)) => supports(&f),
+        (Some(l), Some(r)) => {
+            let between = l.residual * r.residual < 0.0 && far(&l) && far(&r);
+            !between && (supports(&l) || supports(&r))
+        }
     }
 }
 
-/// Does this side's local line support `q`? (module docs)
-fn side_supports(side: &[(f64, f64)], q: (f64, f64), p: &SpikeParams) -> bool {
-    if side.len() < 2 {
+/// Bridge test for a point whose sides are both broken after their nearest neighbour (the
+/// middle of a hole floor seen by 3 pixels): is it on the chord of its two nearest neighbours?
+/// `l`, `r`: those neighbours relative to the point.
+fn bridge_supports(l: (f64, f64), r: (f64, f64), p: &SpikeParams) -> bool {
+    let (dx, dz) = (r.0 - l.0, r.1 - l.1);
+    let len = (dx * dx + dz * dz).sqrt();
+    if len <= 0.0 {
         return false;
     }
-    let base = (p.k_sigma * p.noise_mm).max(p.floor_mm);
-    let full = Line::fit(side, None, q);
-    // l_min is the sum of squared residuals, so l_min <= base^2 bounds each one: the cheap test
-    // settles the usual case without a pass over the residuals.
-    let line = if full.l_min <= base * base || full.max_residual(side, None) <= base {
-        full
-    } else if side.len() >= 3 {
-        let best = (0..side.len())
-            .map(|skip| (skip, Line::fit(side, Some(skip), q)))
-            .min_by(|a, b| a.1.l_min.total_cmp(&b.1.l_min));
-        match best {
-            Some((skip, l)) if l.max_residual(side, Some(skip)) <= base => l,
-            _ => return false,
-        }
-    } else {
+    let (tx, tz) = (dx / len, dz / len);
+    // along-chord position of the point from l, in [0, len] when it lies between them
+    let along = -(tx * l.0 + tz * l.1);
+    if !(0.0..=len).contains(&along) {
         return false;
-    };
-    let (r, d) = line.offsets(q);
-    let extrapolation = if line.l_max > 0.0 { 1.0 / line.n + d * d / line.l_max } else { 1.0 };
-    let ks = p.k_sigma * p.noise_mm;
-    r * r <= (ks * ks * (1.0 + extrapolation)).max(p.floor_mm * p.floor_mm)
+    }
+    let w = -tz * (-l.0) + tx * (-l.1);
+    let atx = tx.abs().max(MIN_TX);
+    let s = along / len;
+    let se = (1.0 + s * s + (1.0 - s) * (1.0 - s)).sqrt();
+    let bias = if p.min_radius_mm > 0.0 { along * (len - along) / (2.0 * p.min_radius_mm) } else { 0.0 };
+    (w / atx).abs() <= (p.k_sigma * p.noise_mm * se).max(p.floor_mm) + bias / atx
 }
 
 /// Keep mask of one profile (valid points in column order).
@@ -205,27 +366,52 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             pts.push((xv, zv));
         }
     }
-    let mut side: Vec<(f64, f64)> = Vec::with_capacity(p.window);
+    let mut left = [(0.0, 0.0); MAX_WINDOW];
+    let mut right = [(0.0, 0.0); MAX_WINDOW];
     for v in 0..pts.len() {
-        let j = cols[v];
-        side.clear();
-        side.extend(
-            (v.saturating_sub(p.window)..v)
-                .rev()
-                .take_while(|&u| j - cols[u] <= p.max_index_span)
-                .map(|u| pts[u]),
-        );
-        if side_supports(&side, pts[v], p) {
-            keep[j] = true;
-            continue;
+        let (j, q) = (cols[v], pts[v]);
+        // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm
+        let mut nl = 0;
+        for u in (v.saturating_sub(p.window)..v).rev() {
+            if j - cols[u] > p.max_index_span {
+                break;
+            }
+            left[nl] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            nl += 1;
         }
-        side.clear();
-        side.extend(
-            (v + 1..(v + 1 + p.window).min(pts.len()))
-                .take_while(|&u| cols[u] - j <= p.max_index_span)
-                .map(|u| pts[u]),
-        );
-        keep[j] = side_supports(&side, pts[v], p);
+        let mut nr = 0;
+        for u in v + 1..(v + 1 + p.window).min(pts.len()) {
+            if cols[u] - j > p.max_index_span {
+                break;
+            }
+            right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
+            nr += 1;
+        }
+        // inside one smooth surface: interpolate from both sides at once (no extrapolation,
+        // no curvature bias); that fit alone decides
+        let (ul, ur) = (nl.min(UNION_PER_SIDE), nr.min(UNION_PER_SIDE));
+        if ul >= 2 && ur >= 2 {
+            let mut both = [(0.0, 0.0); 2 * UNION_PER_SIDE];
+            both[..ul].copy_from_slice(&left[..ul]);
+            both[ul..ul + ur].copy_from_slice(&right[..ur]);
+            if let Some(f) = fit_side(&both[..ul + ur], p) {
+                keep[j] = supported_by(&f, p);
+                continue;
+            }
+        }
+        let fl = side_prediction(&left[..nl], p);
+        // the usual case: the left side explains the point well inside the mixed-pixel band,
+        // so neither test can remove it and the right side is not needed
+        if let Some(f) = &fl {
+            if !far_from(f, p) && supported_by(f, p) {
+                keep[j] = true;
+                continue;
+            }
+        }
+        let fr = side_prediction(&right[..nr], p);
+        let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 2);
+        keep[j] = keep_point(fl, fr, p)
+            || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
     }
 }
 
@@ -503,8 +689,8 @@ mod tests {
             let expect = valid && j != 50;
             assert_eq!(keep[j], expect, "point {j}");
         }
-        // a sharp corner: horizontal then vertical, every point has support on one side
-        let xs: Vec<f64> = (0..20).map(|j| j as f64).chain((0..20).map(|_| 20.0)).collect();
+        // a sharp corner: horizontal then a 70 degree wall, every point has support on one side
+        let xs: Vec<f64> = (0..20).map(|j| j as f64).chain((0..20).map(|j| 20.0 + 0.364 * (1 + j) as f64)).collect();
         let zs: Vec<f64> = (0..20).map(|_| 0.0).chain((0..20).map(|j| 1.0 + j as f64)).collect();
         let keep = spike_mask(&xs, &zs, 1, xs.len(), &params).unwrap();
         assert!(keep.iter().all(|&k| k));
