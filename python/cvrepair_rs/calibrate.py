@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cvrepair_rs import _native
 from cvrepair_rs.archive import Scan, read_scan
 from cvrepair_rs.errors import CalibrationError, InputError
-from cvrepair_rs.frames import Rx, axis_angle, check_transform, inv
+from cvrepair_rs.frames import axis_angle, check_transform, inv
 from cvrepair_rs.io import read_json, write_json
 
 FORMAT = "cvrepair.calibration"
@@ -111,7 +111,7 @@ def _apply_step(poses: np.ndarray, pivots: np.ndarray, centre: np.ndarray, radiu
     return out, centre + step[o:o + 4], radius + step[o + 4]
 
 
-def _propagate(fun, x0: dict[str, Any], cov: np.ndarray, free: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
+def _propagate(fun, cov: np.ndarray, free: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
     """Values of ``fun(step)`` (a dict of floats/arrays) at step 0 and their standard deviations
     by first-order propagation of ``cov`` through central differences on the free parameters."""
     n = cov.shape[0]
@@ -409,8 +409,7 @@ def _cross_section_init(scan: Scan, fits: dict[str, np.ndarray], stations: list[
         coef, *_ = np.linalg.lstsq(np.c_[np.ones(K), sp], ev, rcond=None)
         centre = np.array([coef[0, 0], coef[0, 1], coef[1, 0], coef[1, 1]])
     else:
-        centre = np.array([ev[0, 0], ev[0, 1], 0.0, 0.0]) - np.array([0, 0, 0, 0])
-        centre[:2] = ev[0]
+        centre = np.array([ev[0, 0], ev[0, 1], 0.0, 0.0])
     return poses, centre, radius0
 
 
@@ -501,10 +500,9 @@ def _calibrate_cross_section(scan: Scan, radius_mm: float, params: CalibrationPa
 
     def fun(step):
         P, c, r = _apply_step(fit["T_stage_laser"], fit["pivots"], np.asarray(fit["centre"]), fit["radius"], step)
-        f = _cross_section_figures(P, c, r, T_L0)
-        return {k: v for k, v in f.items()}
+        return _cross_section_figures(P, c, r, T_L0)
 
-    vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    vals, std = _propagate(fun, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
     if abs(vals["radius_mm"] - radius_mm) > params.radius_tolerance_mm:
         raise CalibrationError(f"{label}: fitted radius {vals['radius_mm']:.3f} mm is far from the nominal {radius_mm} mm")
     held, free = _mount_dofs(free_rot, free_tr, K)
@@ -563,20 +561,20 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         return lambda step: _other_mount_figures(f, T_table_stage, step)
 
     fun = fun_for(fit)
-    vals, std = _propagate(fun, {}, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
+    vals, std = _propagate(fun, np.asarray(fit["covariance"]), np.asarray(fit["free"], dtype=bool))
     if cylinder_cov is not None:
         # The cylinder is held at the cross-section's estimate; its uncertainty (centre line and
         # radius, covariance from the cross-section fit) moves these figures too (the radius
         # moves the trace height one to one). Sensitivities from warm-started refits on every few
         # profiles, one per cylinder parameter, then J C J^T is added.
-        sub = slice(None, None, max(1, x.shape[0] // 300))
+        sub = slice(None, None, max(1, x.shape[0] // 150))
         xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
         start = np.ascontiguousarray(fit["T_stage_laser"])
         cyl0 = np.array(centre + [radius])
 
         def refit(cyl):
             f2 = _native.fit_cylinder_joint(xs_, zs_, ts_, ss_, start, list(map(float, cyl[:4])), float(cyl[4]), free_rot,
-                                            free_tr, [False] * 4, False, params.robust, 3, 50, list(prior))
+                                            free_tr, [False] * 4, False, params.robust, 2, 50, list(prior))
             return fun_for(f2)(np.zeros(np.asarray(f2["covariance"]).shape[0]))
 
         base = refit(cyl0)
@@ -646,14 +644,29 @@ def compensation_summary(dev: np.ndarray, profile: np.ndarray, n_profiles: int) 
 
 
 def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.PathLike[str], *, radius_mm: float = 25.0,
-              params: CalibrationParams | None = None) -> dict[str, Any]:
+              params: CalibrationParams | dict[str, Any] | None = None) -> dict[str, Any]:
     """Calibrate the cell from scans of the standard cylinder (radius ``radius_mm``, mm).
 
     ``scans``: archives (paths or :class:`Scan`): exactly one ``cross_section`` scan (one or
     more stations; the eccentric misalignment and the stage axis come from it) and any number
     of scans of other mounts (e.g. ``longitudinal``) of the same cylinder, each of which refines
-    its mount's ``T_table_laser``. Returns the ``calibration.json`` content (CONVENTIONS);
+    its mount's ``T_table_laser``. ``params``: :class:`CalibrationParams` or a dict of its fields
+    (a bad one is a ``ConfigError``). Returns the ``calibration.json`` content (CONVENTIONS);
     raises :class:`CalibrationError` when the data cannot support the calibration."""
+    try:
+        return _calibrate(scans, radius_mm, params)
+    finally:
+        _GRIDS.clear()
+
+
+def _calibrate(scans, radius_mm: float, params: CalibrationParams | dict[str, Any] | None) -> dict[str, Any]:
+    if isinstance(params, dict):
+        try:
+            params = CalibrationParams.model_validate(params)
+        except Exception as exc:
+            from cvrepair_rs.errors import ConfigError
+
+            raise ConfigError(f"calibration parameters: {exc}") from None
     p = params or CalibrationParams()
     if not (isinstance(radius_mm, (int, float)) and math.isfinite(radius_mm) and radius_mm > 0):
         raise InputError(f"calibrate: radius_mm = {radius_mm!r}; expected a positive length in mm")
@@ -738,7 +751,6 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
         "laser_tilt_deg": vals["laser_tilt_deg"], "laser_tilt_deg_std": std["laser_tilt_deg"],
         "residual_rms_mm": jfit["rms"], "n_points": jfit["n_points"],
     }
-    paper_out = {k: v for k, v in paper.items()}
     out: dict[str, Any] = {
         "format": FORMAT, "version": VERSION, "units": "mm",
         "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -761,10 +773,9 @@ def calibrate(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.P
                                        "eccentricity at the station is reported"]),
         "mounts": mounts_out,
         "stations": station_fits,
-        "methods": {"joint": joint, "paper": paper_out},
+        "methods": {"joint": joint, "paper": paper},
         "compensation": comp,
     }
-    _GRIDS.clear()
     return _clean(out)
 
 
