@@ -437,8 +437,8 @@ def _write_report(ctx: dict[str, Any], summary: dict[str, Any]) -> Path:
              "removed %", "under-cut b mm", "under-cut c mm/mm\u00b2", "cycle time s"], rows,
             note=f"{'converged' if loop['converged'] else 'did not converge'}: {loop['reason']}. Total cycle time "
                  f"{loop['cycle_time_s']:.1f} s.")
-    t = summary["timings_s"]
-    r.table("Wall time per stage (s)", ["stage", "seconds"], [[k, v] for k, v in t.items()])
+    t = {k: v for k, v in summary["timings_s"].items() if k not in ("report", "total")}
+    r.table("Wall time per stage (s)", ["stage", "seconds"], [[k, v] for k, v in t.items()] + [["all stages before the report", sum(t.values())]])
     rep.add_run_figures(r, ctx, summary)
     path = ctx["out"] / "report.html"
     r.write(path)

@@ -70,8 +70,9 @@ class LoopParams(BaseModel):
     compensation_gain: float = Field(1.0, gt=0, le=1, description="share of the predicted under-cut added to the command")
     compensation_safety: float = Field(1.0, ge=0, le=10, description="the compensation is held back by this many standard errors of the under-cut model's prediction")
     max_compensation_mm: float = Field(2.0, gt=0, le=10, description="largest depth correction (deeper or shallower) applied to any point, mm")
+    fit_drift: bool = Field(False, description="also fit a linear drift of the under-cut along x (a rotation error of the eye-to-hand transform); off by default: the chip varies along a line too, and a spurious drift gouges")
     min_chip_mm2: float = Field(0.02, ge=0, description="points whose predicted chip is below this are never commanded deeper, mm^2")
-    air_lift_mm: float = Field(0.015, ge=0, le=1, description="points with no predicted chip are lifted this much above the target (tool-tilt rim allowance), mm")
+    air_lift_mm: float = Field(0.1, ge=0, le=1, description="points with no predicted chip are lifted this much above the target (tool-tilt rim allowance), mm")
     min_estimation_depth_mm: float = Field(0.15, ge=0, description="a cell enters the under-cut estimate only where the plan removes more than this (and 1.5 b + 0.05), mm")
     segment_mm: float = Field(3.0, gt=0, le=50, description="passes are split into segments this long for prediction, estimation and compensation, mm")
     min_layer_depth_mm: float = Field(0.25, ge=0, description="a roughing layer that would remove less than this is skipped for the next layer, mm")
@@ -385,6 +386,7 @@ class UndercutModel:
     x_ref_mm: float = 0.0
     n_samples: int = 0
     rms_mm: float = 0.0
+    x_span_mm: tuple[float, float] = (-math.inf, math.inf)  # the drift is not extrapolated beyond the samples
 
     @property
     def standard_error_mm(self) -> float:
@@ -394,11 +396,12 @@ class UndercutModel:
 
     def predict(self, chip_mm2: Any, x_mm: Any) -> Any:
         """Predicted under-cut (mm) at chip ``chip_mm2`` and axial position ``x_mm``."""
-        return self.b_mm + self.g_per_mm * (np.asarray(x_mm) - self.x_ref_mm) + self.c_mm_per_mm2 * np.asarray(chip_mm2)
+        x = np.clip(np.asarray(x_mm, dtype=np.float64), self.x_span_mm[0], self.x_span_mm[1])
+        return self.b_mm + self.g_per_mm * (x - self.x_ref_mm) + self.c_mm_per_mm2 * np.asarray(chip_mm2)
 
 
 def fit_undercut(samples: list[tuple[float, float, float, int]], min_spread_mm2: float = 0.5,
-                 min_spread_x_mm: float = 10.0) -> UndercutModel:
+                 min_spread_x_mm: float = 10.0, drift: bool = True) -> UndercutModel:
     """Robust weighted least squares of ``u = b + g (x - x_ref) + c A`` over (A, x, u, n_points)
     samples: weights sqrt(n), Huber reweighting; ``c`` (``g``) is held at 0 when the chips (the
     positions) spread too little to tell it apart from ``b``; ``c`` is never negative (a robot
@@ -411,7 +414,7 @@ def fit_undercut(samples: list[tuple[float, float, float, int]], min_spread_mm2:
     w = np.sqrt(np.array([s[3] for s in samples], dtype=float))
     x_ref = float(np.average(x, weights=w))
     use_c = float(np.ptp(A)) >= min_spread_mm2 and len(samples) >= 4
-    use_g = float(np.ptp(x)) >= min_spread_x_mm and len(samples) >= 4
+    use_g = drift and float(np.ptp(x)) >= min_spread_x_mm and len(samples) >= 4
 
     def solve(with_c: bool) -> tuple[np.ndarray, list[str]]:
         cols, names = [np.ones_like(A)], ["b"]
@@ -437,7 +440,8 @@ def fit_undercut(samples: list[tuple[float, float, float, int]], min_spread_mm2:
     if vals.get("c", 0.0) < 0.0:
         coef, names = solve(False)
         vals = dict(zip(names, coef))
-    m = UndercutModel(float(vals["b"]), float(vals.get("g", 0.0)), float(vals.get("c", 0.0)), x_ref, len(samples))
+    m = UndercutModel(float(vals["b"]), float(vals.get("g", 0.0)), float(vals.get("c", 0.0)), x_ref, len(samples),
+                      x_span_mm=(float(x.min()), float(x.max())))
     res = u - m.predict(A, x)
     m.rms_mm = float(np.sqrt(np.average(res**2, weights=w)))
     return m
@@ -739,7 +743,7 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
                 ps = last_passes[k]
                 rec.pass_undercut_mm.append({"layer": ps.layer, "line": ps.line, "finishing": ps.finishing,
                                              "undercut_mm": float(np.median(us)), "n_segments": len(us)})
-            model = fit_undercut(samples)
+            model = fit_undercut(samples, drift=p.fit_drift)
             rec.undercut_b_mm, rec.undercut_c_mm_per_mm2 = model.b_mm, model.c_mm_per_mm2
             rec.undercut_g_per_mm, rec.undercut_rms_mm = model.g_per_mm, model.rms_mm
         if truth is not None:
