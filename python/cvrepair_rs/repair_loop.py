@@ -17,21 +17,22 @@ One iteration
    (O.4). The first milling iteration keeps ``first_pass_offset_mm`` above the nominal surface:
    nothing is known yet about where the robot really cuts (eye-to-hand error, compliance), and
    a margin larger than that uncertainty means it cannot gouge. Later iterations aim at
-   ``nominal + finish_margin_mm``.
-4. **Predict.** The planned path is cut, ideally (rigid robot, exact transforms), into a model
-   of the measured stock: the predicted surface, which cells each pass shapes last, and each
-   pass's chip section (volume removed per unit feed length).
-5. **Compensate.** Each pass is shifted deeper along its tool axis by
-   ``gain * (b + c * A_pass)``, the under-cut model fitted on the previous rescans (below),
-   held back by ``compensation_safety`` standard errors of the model, never deeper where the
-   pass meets no material (only shallower, if the robot was found to cut too deep), and clamped
-   to ``max_compensation_mm``.
+   ``nominal + finish_margin_mm``. Only the plan's first layer is milled before the next
+   rescan (layer by layer, as the paper mills), so every pass meets measured stock.
+4. **Predict.** The layer's passes, in 3 mm segments, are cut into the loop's own model of the
+   measured stock: the predicted surface, the segment that shapes each cell last, and each
+   segment's chip section (volume removed per unit length).
+5. **Compensate.** Each point is commanded deeper along its robot-frame tool axis by the
+   under-cut model at the chip predicted there, held back by ``compensation_safety`` standard
+   errors; where the pass meets no material it is never commanded deeper (only shallower) and is
+   lifted by ``air_lift_mm``; clamped to ``max_compensation_mm``.
 6. **Mill** through the robot's TRUE chain with its compliance (``cvrepair_rs.mill``).
-7. **Rescan** and estimate: for each pass, the under-cut is the median of (rescanned radius -
-   predicted radius) over the cells it shaped, plus the compensation it was given; a robust
-   weighted least-squares fit over all passes so far gives ``u = b + c A`` (``b`` a systematic
-   offset along the tool axis, e.g. the eye-to-hand error; ``c`` the compliance per mm^2 of
-   chip). With too little spread in A, ``c`` is held at 0 and ``b`` alone is fitted.
+7. **Rescan** and estimate: per segment, the under-cut is the median of (rescanned - predicted
+   radius) over the cells it shaped last (where the plan removed clearly more than the expected
+   under-cut, and under the middle of the cutter), plus the compensation it was given; a robust
+   fit over all segments so far gives ``u = b + c A`` (``b`` a systematic offset along the tool
+   axis, e.g. the eye-to-hand error; ``c`` the compliance per mm^2 of chip; optionally a drift
+   along x). See docs/repair_loop.md for the reasons behind each rule and measured results.
 
 Every iteration is recorded (:class:`IterationRecord`), with the measured figures the loop
 itself sees and, when a simulator truth is given, the true ones (excess, gouge, removed volume).
