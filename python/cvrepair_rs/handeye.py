@@ -63,6 +63,8 @@ class HandEyeParams(BaseModel):
         "through the part axis (a hole cut as a radial height field, as the simulator makes them)")
     max_mislabelled_fraction: float = Field(0.08, gt=0, lt=1, description="more samples off a round rim: spiky")
     max_centre_std_mm: float = Field(0.5, gt=0, description="posterior centre std above this: ill-constrained hole")
+    shadow_labels: bool = Field(True, description="count rays that returned nothing between two surface samples of a "
+                                "profile as inside the hole (the triangulation shadow); off reproduces the biased labels")
 
 
 # ----------------------------------------------------------------------------------- markers CSV
@@ -363,7 +365,14 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
         ring = win & (np.abs(np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1]) - rr) < 1.6)
         lat = np.stack([s, rho * np.sin(dphi)], 1)
         lat_in = np.stack([s, (r if p.hole_walls == "radial" else rho) * np.sin(dphi)], 1)
-        rec["_inside"] = _thin(lat_in[ring & (np.abs(h - floor) < p.surface_tol_mm)])
+        inside = lat_in[ring & (np.abs(h - floor) < p.surface_tol_mm)]
+        if p.shadow_labels:
+            shadow = _shadowed_rays(np.flatnonzero(win & (np.abs(h) < p.surface_tol_mm)), prof, pix, lat, skey, 2 * rr + 3.0)
+            if len(shadow):
+                shadow = shadow[np.abs(np.hypot(shadow[:, 0] - cc[0], shadow[:, 1] - cc[1]) - rr) < 1.6]
+                inside = np.concatenate([inside, shadow])
+            rec["n_shadow_labels"] = int(len(shadow))
+        rec["_inside"] = _thin(inside)
         rec["_outside"] = _thin(lat[ring & (np.abs(h) < p.surface_tol_mm)])
         rec["_frame"] = (phc, cc.copy())
         if s[members].min() < s_lo + 1.0 or s[members].max() > s_hi - 1.0:
@@ -419,6 +428,36 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
         for key in ("_inside", "_outside", "_frame"):
             h_.pop(key, None)
     return {"holes": holes, "cylinder": {"point": c0, "axis": u, "radius_mm": r}}
+
+
+def _shadowed_rays(surf: np.ndarray, prof: np.ndarray, pix: np.ndarray, lat: np.ndarray, skey: np.ndarray,
+                   max_gap_mm: float) -> np.ndarray:
+    """Tangent-plane positions (like ``lat``, mm) where the rays of pixels that returned nothing
+    cross the surface, for pixels between two surface-level samples ``surf`` of one profile.
+
+    A profile runs straight along the surface, so its rays cross the surface level at positions
+    linear in the pixel index between two surface samples. Near a hole a ray that returns nothing
+    went into the hole (the camera, off the laser plane, cannot see that part of the floor: the
+    triangulation shadow, on one side of every hole) or was a random dropout (rare; the soft
+    labels tolerate it). Counting these rays as "inside" keeps the labels symmetric about the
+    hole; leaving them out, the shadowed side has only surface labels and the posterior mean is
+    pulled toward the lit side (a common tangential bias, i.e. a rotation about the stage axis)."""
+    if len(surf) < 2:
+        return np.zeros((0, 2))
+    o = surf[np.lexsort((pix[surf], prof[surf]))]
+    a, b = o[:-1], o[1:]
+    gap = pix[b].astype(np.int64) - pix[a].astype(np.int64)
+    sel = (prof[a] == prof[b]) & (gap > 1) & (np.linalg.norm(lat[b] - lat[a], axis=1) < max_gap_mm)
+    out = []
+    for i, j, g in zip(a[sel], b[sel], gap[sel]):
+        ks = np.arange(1, g)
+        keys = int(prof[i]) * 1_000_000 + int(pix[i]) + ks
+        pos = np.clip(np.searchsorted(skey, keys), 0, len(skey) - 1)
+        missing = skey[pos] != keys
+        if missing.any():
+            t = (ks[missing] / g)[:, None]
+            out.append(lat[i] + t * (lat[j] - lat[i]))
+    return np.concatenate(out) if out else np.zeros((0, 2))
 
 
 def _thin(pts: np.ndarray, most: int = 5000) -> np.ndarray:
