@@ -13,7 +13,9 @@ cancels, so it need not be known). We therefore
    profile and between neighbouring profiles, the surface-to-floor transitions are interpolated
    to half the hole depth, which places the rim to a fraction of the scanner's x pitch; the rim
    is an exact circle in the tangent coordinates (s, R sin(dphi)), fitted geometrically with
-   Tukey weights;
+   Tukey weights; the centre is then refined as the posterior mean given every sample near the
+   rim labelled inside (floor depth, or a ray that returned nothing between two surface samples
+   of its profile: the triangulation shadow) or outside (surface level);
 4. reject partial (rim seen over less than ``min_rim_coverage_deg``), occluded (too few rim
    points) and spiky (rim residual or radius off) holes, saying which and why;
 5. match holes to CSV markers by RANSAC on rigid-distance consistency, then solve ``T_robot_table``
