@@ -26,7 +26,6 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
-import functools
 import glob as _glob
 import hashlib
 import json
@@ -58,6 +57,7 @@ __all__ = [
     "expand_inputs",
     "file_sha256",
     "make_settings",
+    "prepared_cad",
     "process_archive",
     "read_records",
     "records_table",
@@ -320,6 +320,33 @@ def cad_mesh(settings: BatchSettings) -> Any:
     return mesh
 
 
+_PREPARED_CAD: dict[str, Any] = {}
+#: Per-process counters of :func:`prepared_cad`: ``builds`` (CAD prepared: native mesh and
+#: sharp edges built) and ``hits`` (served from the cache).
+PREPARED_CAD_STATS = {"builds": 0, "hits": 0}
+_PREPARED_CAD_LOCK = threading.Lock()
+
+
+def prepared_cad(settings: BatchSettings) -> Any:
+    """The settings' CAD model as a :class:`cvrepair_rs.identify.PreparedCad` (native mesh and
+    sharp edges built), once per process: cached under the CAD file's content hash, so every
+    archive a worker process inspects after its first reuses the search structures."""
+    from cvrepair_rs.identify import PreparedCad
+
+    with _PREPARED_CAD_LOCK:
+        cad = _PREPARED_CAD.get(settings.cad_sha256)
+        if cad is not None:
+            PREPARED_CAD_STATS["hits"] += 1
+            return cad
+        cad = PreparedCad.from_mesh(cad_mesh(settings))
+        cad.name = settings.cad_name
+        cad.prepare(_stage_params(settings.params, "identify"))
+        _PREPARED_CAD.clear()  # one batch, one CAD: do not hold the previous one's structures
+        _PREPARED_CAD[settings.cad_sha256] = cad
+        PREPARED_CAD_STATS["builds"] += 1
+        return cad
+
+
 def is_calibration_scan(scan: Any, calibration: Mapping[str, Any] | None) -> bool:
     """True when the archive is to be calibrated rather than inspected: a cross-section scan, or
     a scan of the calibration's standard part."""
@@ -370,57 +397,6 @@ def _defect_metrics(defects: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-class _PhaseClock:
-    """Times the reconstruct and register calls that ``identify`` makes, per thread.
-
-    ``identify`` calls ``cvrepair_rs.reconstruct.reconstruct`` and
-    ``cvrepair_rs.identify.register`` through their modules' globals; wrapping those two names
-    (once per process, transparently: same arguments, same results) lets the batch report where
-    an inspection's time goes without the stage having to report it.
-    """
-
-    _local = threading.local()
-    _installed = False
-    _lock = threading.Lock()
-
-    @classmethod
-    def install(cls) -> None:
-        with cls._lock:
-            if cls._installed:
-                return
-            from cvrepair_rs import identify as identify_mod
-            from cvrepair_rs import reconstruct as reconstruct_mod
-
-            reconstruct_mod.reconstruct = cls._timed("reconstruct", reconstruct_mod.reconstruct)
-            identify_mod.register = cls._timed("register", identify_mod.register)
-            cls._installed = True
-
-    @classmethod
-    def _timed(cls, phase: str, fn: Callable[..., Any]) -> Callable[..., Any]:
-        @functools.wraps(fn)
-        def wrapper(*args: Any, **kwargs: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                acc = getattr(cls._local, "acc", None)
-                if acc is not None:
-                    acc[phase] = acc.get(phase, 0.0) + time.perf_counter() - t0
-
-        return wrapper
-
-    @classmethod
-    @contextlib.contextmanager
-    def measure(cls) -> Iterator[dict[str, float]]:
-        cls.install()
-        acc: dict[str, float] = {}
-        cls._local.acc = acc
-        try:
-            yield acc
-        finally:
-            cls._local.acc = None
-
-
 def process_archive(path: str | os.PathLike[str], settings: BatchSettings,
                     companions: Sequence[str] = ()) -> ArchiveResult:
     """The real per-archive pipeline (the default task of :func:`run_batch`).
@@ -458,12 +434,14 @@ def process_archive(path: str | os.PathLike[str], settings: BatchSettings,
 
     from cvrepair_rs.identify import identify
 
-    mesh = cad_mesh(settings)
     t0 = time.perf_counter()
-    with _PhaseClock.measure() as phases:
-        inspection = identify(scan, settings.calibration, mesh,
-                              params=_stage_params(settings.params, "identify"))
+    cad = prepared_cad(settings)  # built by the first archive of this process, then reused
+    inspection = identify(scan, settings.calibration, cad,
+                          params=_stage_params(settings.params, "identify"))
     elapsed = time.perf_counter() - t0
+    # identify reports its own phases; what is not reconstruct or register (CAD preparation,
+    # deviation, segmentation) is the inspection proper
+    phases = {k: float(inspection.timings.get(k, 0.0)) for k in ("reconstruct", "register")}
     timings.update(phases)
     timings["identify"] = max(0.0, elapsed - sum(phases.values()))
     reg = inspection.registration or {}
@@ -614,13 +592,13 @@ def _init_local_worker(settings: BatchSettings, rust_threads: int) -> None:
     _WORKER_SETTINGS = settings
     bound_rust_threads(rust_threads)
     if settings.task_name == _task_name(process_archive):
-        # Pay the imports and the CAD parse while the pool starts, not in the first archive.
+        # Pay the imports and the CAD preparation while the pool starts, not in the first archive.
         import cvrepair_rs.archive  # noqa: F401
         import cvrepair_rs.calibrate  # noqa: F401
         import cvrepair_rs.identify  # noqa: F401
 
-        with contextlib.suppress(CvRepairError):  # a bad CAD file fails each task, with its row
-            cad_mesh(settings)
+        with contextlib.suppress(Exception):  # a bad CAD file fails each task, with its row
+            prepared_cad(settings)
 
 
 def _run_local_job(job: ArchiveJob, run_id: str) -> dict[str, Any]:

@@ -42,7 +42,10 @@ Pipeline (frames per CONVENTIONS; lengths mm, angles rad):
 
 from __future__ import annotations
 
+import hashlib
 import os
+import threading
+import time
 import warnings
 from collections import deque
 from dataclasses import dataclass, field
@@ -114,7 +117,8 @@ class Inspection:
     """The result of :func:`identify`: ``defects`` (dicts as in ``defects.json``), ``cloud`` (the
     scan in the part frame with ``scalars["deviation"]`` mm), ``registration`` (dict),
     ``thresholds`` (dict), ``grid`` (:class:`DeviationGrid`), ``defect_points`` (one index array
-    into ``cloud`` per defect), ``suppressed`` (regions rejected and why), ``warnings``."""
+    into ``cloud`` per defect), ``suppressed`` (regions rejected and why), ``warnings``,
+    ``timings`` (s per phase)."""
 
     defects: list[dict[str, Any]]
     cloud: Any
@@ -125,6 +129,10 @@ class Inspection:
     suppressed: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     source: dict[str, Any] = field(default_factory=dict)
+    #: wall time (s) per phase of :func:`identify`: ``read`` (when given a path), ``prepare_cad``
+    #: (native mesh and sharp edges; near zero with a prepared :class:`PreparedCad`),
+    #: ``reconstruct``, ``register``, ``deviation``, ``segment``. Not part of ``defects.json``.
+    timings: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The ``defects.json`` content (CONVENTIONS): frame, defects, registration, thresholds."""
@@ -409,20 +417,34 @@ def _peak_height(theta: np.ndarray, x: np.ndarray, dev: np.ndarray, r: float, pe
     return float(sign * value)
 
 
-def _sharp_edge_samples(vertices: np.ndarray, faces: np.ndarray, angle_deg: float, step: float) -> np.ndarray:
-    """Points every ``step`` mm along the CAD edges whose dihedral turn exceeds ``angle_deg``."""
+def _sharp_edge_segments(vertices: np.ndarray, faces: np.ndarray, angle_deg: float) -> np.ndarray:
+    """(E, 2, 3) end points of the CAD edges whose dihedral turn exceeds ``angle_deg`` (mesh
+    frame, mm). Coincident vertices are merged first: an STL stores every triangle with its own
+    corners, and without merging no two faces would share an edge."""
     import trimesh
 
-    m = trimesh.Trimesh(vertices, faces, process=False)
+    m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
+    m.merge_vertices()
     sharp = m.face_adjacency_angles > np.radians(angle_deg)
     edges = m.face_adjacency_edges[sharp]
-    if edges.shape[0] == 0:
+    return np.ascontiguousarray(np.stack([m.vertices[edges[:, 0]], m.vertices[edges[:, 1]]], axis=1)
+                                if edges.shape[0] else np.empty((0, 2, 3)))
+
+
+def _sample_segments(segments: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` mm (at most) along each segment of ``segments`` (E, 2, 3), ends included."""
+    if segments.shape[0] == 0:
         return np.empty((0, 3))
-    a, b = m.vertices[edges[:, 0]], m.vertices[edges[:, 1]]
+    a, b = segments[:, 0], segments[:, 1]
     n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step)).astype(int)
     t = np.concatenate([np.arange(k + 1) / k for k in n])
-    rep = np.repeat(np.arange(edges.shape[0]), n + 1)
+    rep = np.repeat(np.arange(segments.shape[0]), n + 1)
     return np.ascontiguousarray(a[rep] + t[:, None] * (b[rep] - a[rep]))
+
+
+def _sharp_edge_samples(vertices: np.ndarray, faces: np.ndarray, angle_deg: float, step: float) -> np.ndarray:
+    """Points every ``step`` mm along the CAD edges whose dihedral turn exceeds ``angle_deg``."""
+    return _sample_segments(_sharp_edge_segments(vertices, faces, angle_deg), step)
 
 
 def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndarray, normal: np.ndarray,
@@ -469,11 +491,15 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
     sigma_map = max(sigma_map, 1e-9)
     seed_t, grow_t = params.k_sigma * sigma_map, params.grow_k_sigma * sigma_map
     margin = params.sharp_edge_margin_mm or 3 * cell
-    if sharp_edges.shape[0]:
-        edge_dist, _ = _native.KdTree(sharp_edges).nearest(np.ascontiguousarray(points_P[idx_lat]))
-        near_edge = np.asarray(edge_dist) <= margin
-    else:
-        near_edge = np.zeros(idx_lat.shape[0], dtype=bool)
+    edge_tree = _native.KdTree(sharp_edges) if sharp_edges.shape[0] else None
+
+    def near_edge_fraction(core: np.ndarray) -> float:
+        # Only the core points of candidate regions are looked up: querying every lateral point
+        # cost more than the rest of the segmentation together.
+        if edge_tree is None or not core.any():
+            return 0.0
+        dist, _ = edge_tree.nearest(np.ascontiguousarray(points_P[idx_lat[core]]))
+        return float(np.mean(np.asarray(dist) <= margin))
     theta_c = (np.arange(n_th) + 0.5) * dth
     x_c = x0 + (np.arange(n_x) + 0.5) * dx
     label = np.zeros((n_th, n_x), dtype=np.int32)
@@ -516,7 +542,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
             # capped at 0.4 of the footprint's equivalent radius.
             fit_r = min(params.peak_fit_radius_mm, 0.4 * np.sqrt(core_area / np.pi))
             height = _peak_height(th, xs, dev, float(radius.ravel()[k_peak]), pk, fit_r, sign)
-            frac_edge = float(near_edge[core_points].mean()) if core_points.any() else 0.0
+            frac_edge = near_edge_fraction(core_points)
             entry_region = {"kind": kind, "area_mm2": core_area, "max_height_mm": height, "n_points": int(pts_idx.shape[0]),
                             "centroid_mm": centroid, "near_sharp_edge_fraction": frac_edge}
             if frac_edge >= 0.5 and height < params.false_feature_max_height_mm:
@@ -576,6 +602,109 @@ def _load_cad(cad_mesh: Any) -> tuple[np.ndarray, np.ndarray]:
     raise InputError(f"cad_mesh: expected a mesh path, a trimesh.Trimesh or (vertices, faces), got {type(cad_mesh).__name__}")
 
 
+class PreparedCad:
+    """A CAD model (part frame P, mm) prepared once for any number of :func:`identify` calls.
+
+    Holds the mesh arrays, their content hash ``sha256`` and, built lazily on first use and then
+    kept: the native mesh (parry3d BVH and pseudo-normals, the target of point-to-mesh ICP and
+    of the signed distance) and the sharp CAD edges per dihedral-angle threshold. ``identify``
+    rebuilds all of these for every call when given a path or a trimesh; a batch builds them
+    once per process.
+
+    Pickling keeps the arrays, the hash and the edge segments and drops the native mesh, which
+    the receiving process rebuilds on first use (so it can go to a process pool or a Dask
+    worker). ``native_builds`` counts the native mesh builds of this object (in this process).
+    Thread-safe: concurrent first uses build once.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, name: str = "") -> None:
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        f = np.ascontiguousarray(faces, dtype=np.int64)
+        if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
+            raise InputError(f"CAD mesh {name!r}: vertices must be (V, 3) float64 mm, got shape {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+            raise InputError(f"CAD mesh {name!r}: faces must be (F, 3) vertex indices, got shape {f.shape}")
+        v.flags.writeable = False
+        f.flags.writeable = False
+        self.vertices, self.faces, self.name = v, f, name
+        h = hashlib.sha256()
+        for arr in (v, f):
+            h.update(repr(arr.shape).encode())
+            h.update(arr.tobytes())
+        self.sha256 = h.hexdigest()
+        self._segments: dict[float, np.ndarray] = {}
+        self._init_native()
+
+    def _init_native(self) -> None:
+        self._mesh: Any = None
+        self._lock = threading.Lock()
+        self.native_builds = 0
+
+    @classmethod
+    def from_mesh(cls, cad_mesh: Any) -> PreparedCad:
+        """Prepare ``cad_mesh``: a mesh file path (STL/OBJ/PLY), a ``trimesh.Trimesh`` or a
+        ``(vertices, faces)`` pair in the part frame, mm. A ``PreparedCad`` is returned as is."""
+        if isinstance(cad_mesh, PreparedCad):
+            return cad_mesh
+        verts, faces = _load_cad(cad_mesh)
+        name = os.fspath(cad_mesh) if isinstance(cad_mesh, (str, os.PathLike)) else type(cad_mesh).__name__
+        return cls(verts, faces, name=name)
+
+    @property
+    def mesh(self) -> Any:
+        """The native mesh (``_native.Mesh``, BVH built once), built on first use."""
+        if self._mesh is None:
+            with self._lock:
+                if self._mesh is None:
+                    self._mesh = _native.Mesh(self.vertices, self.faces)
+                    self.native_builds += 1
+        return self._mesh
+
+    def sharp_edge_segments(self, angle_deg: float) -> np.ndarray:
+        """(E, 2, 3) end points (P, mm) of the edges whose dihedral turn exceeds ``angle_deg``."""
+        key = float(angle_deg)
+        seg = self._segments.get(key)
+        if seg is None:
+            with self._lock:
+                seg = self._segments.get(key)
+                if seg is None:
+                    seg = _sharp_edge_segments(self.vertices, self.faces, key)
+                    seg.flags.writeable = False
+                    self._segments[key] = seg
+        return seg
+
+    def sharp_edge_samples(self, angle_deg: float, step_mm: float) -> np.ndarray:
+        """Points (P, mm) at most ``step_mm`` apart along the edges sharper than ``angle_deg``."""
+        return _sample_segments(self.sharp_edge_segments(angle_deg), step_mm)
+
+    def prepare(self, params: IdentifyParams | None = None) -> PreparedCad:
+        """Build now what :func:`identify` with ``params`` will use (the native mesh and the
+        sharp edges at ``params.sharp_edge_angle_deg``); returns ``self``."""
+        _ = self.mesh
+        self.sharp_edge_segments((params or IdentifyParams()).sharp_edge_angle_deg)
+        return self
+
+    @property
+    def axis_radius_range_mm(self) -> tuple[float, float]:
+        """(min, max) distance of the vertices from the part axis (+x_P through the origin), mm:
+        the nominal radii of a turned part."""
+        r = np.hypot(self.vertices[:, 1], self.vertices[:, 2])
+        return float(r.min()), float(r.max())
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"vertices": self.vertices, "faces": self.faces, "name": self.name, "sha256": self.sha256,
+                "segments": dict(self._segments)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.vertices, self.faces = state["vertices"], state["faces"]
+        self.name, self.sha256, self._segments = state["name"], state["sha256"], dict(state["segments"])
+        self._init_native()
+
+    def __repr__(self) -> str:
+        return (f"PreparedCad({self.name!r}, {self.vertices.shape[0]} vertices, {self.faces.shape[0]} faces, "
+                f"sha256={self.sha256[:12]}, native={'built' if self._mesh is not None else 'lazy'})")
+
+
 def identify(
     scan: Any,
     calibration: dict | None,
@@ -588,8 +717,10 @@ def identify(
     allow_nominal: bool = False,
 ) -> Inspection:
     """Find the defects of the part in ``scan`` (a :class:`~cvrepair_rs.archive.Scan` or an
-    archive path) against its CAD model ``cad_mesh`` (path, trimesh or ``(vertices, faces)`` in
-    the part frame P, mm).
+    archive path) against its CAD model ``cad_mesh`` (a :class:`PreparedCad`, or a path, trimesh
+    or ``(vertices, faces)`` in the part frame P, mm). Pass a :class:`PreparedCad` when inspecting
+    many scans of one part: its search structures are then built once, not per call; the result
+    is the same.
 
     Poses come from ``calibration`` (``calibration.json`` content, see
     :func:`cvrepair_rs.reconstruct.poses_for`); ``T_table_laser`` (K, 4, 4) and ``T_table_stage``
@@ -597,17 +728,29 @@ def identify(
     prior ``T_stage_part0`` (array, text or JSON file). ``allow_nominal`` lets a calibration
     without this mount fall back to the nominal scanner pose (with a warning).
 
-    Returns an :class:`Inspection`; every defect is in P. Raises :class:`InputError` for bad
+    Returns an :class:`Inspection`; every defect is in P; ``Inspection.timings`` holds the wall
+    time (s) of each phase. Raises :class:`InputError` for bad
     input and :class:`RegistrationError` when the scan cannot be registered to the CAD model.
     """
     from cvrepair_rs import archive
     from cvrepair_rs.reconstruct import FilterParams, poses_for, reconstruct
 
     params = params or IdentifyParams()
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(phase: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[phase] = timings.get(phase, 0.0) + now - clock
+        clock = now
+
     if isinstance(scan, (str, os.PathLike)):
         scan = archive.read_scan(scan)
-    verts, faces = _load_cad(cad_mesh)
-    mesh = _native.Mesh(np.ascontiguousarray(verts), np.ascontiguousarray(faces))
+        lap("read")
+    cad = PreparedCad.from_mesh(cad_mesh)
+    mesh = cad.mesh
+    lap("prepare_cad")
     notes: list[str] = []
     if not mesh.is_oriented:
         notes.append("CAD mesh is not a closed, consistently oriented surface: deviation signs are unreliable "
@@ -627,6 +770,7 @@ def identify(
         poses.sources["T_table_stage"] = "given explicitly"
     T_prior = poses.T_stage_part0
     cloud = reconstruct(scan, frame="part", **poses.kwargs(), filters=FilterParams())
+    lap("reconstruct")
     if len(cloud) < 100:
         raise InputError(f"identify: only {len(cloud)} valid points in the scan; expected a scanned part")
     reg = register(cloud.points, mesh, np.eye(4), params.icp)
@@ -634,15 +778,19 @@ def identify(
     T_stage_part0 = T_prior @ frames.inv(T_P_prior)
     cloud.points = np.ascontiguousarray(frames.apply(T_P_prior, cloud.points))
     cloud.frame = "part"
+    lap("register")
     sd = signed_distance(mesh, cloud.points) if mesh.is_oriented else _native.signed_distance(mesh, cloud.points)
     deviation = np.asarray(sd["distance"])
     cloud.scalars["deviation"] = deviation
     usable = np.asarray(sd["sign_reliable"], dtype=bool)
+    lap("deviation")
     spacing = float(reg.spacing)
     cell = params.grid_mm or 2.0 * spacing
-    edges = _sharp_edge_samples(verts, faces, params.sharp_edge_angle_deg, cell / 2)
+    edges = cad.sharp_edge_samples(params.sharp_edge_angle_deg, cell / 2)
+    lap("prepare_cad")
     defects, members, suppressed, grid, thresholds = segment_turned(
         cloud.points, deviation, np.asarray(sd["closest"]), np.asarray(sd["normal"]), usable, params, spacing, edges)
+    lap("segment")
     registration = {
         "T_stage_part0": T_stage_part0,
         "T_stage_part0_prior": T_prior,
@@ -656,4 +804,6 @@ def identify(
         notes.append(f"registration did not converge ({reg.stop_reason}); deviations may be biased")
     return Inspection(defects=defects, cloud=cloud, registration=registration, thresholds=thresholds, grid=grid,
                       defect_points=members, suppressed=suppressed, warnings=notes,
-                      source={"archive": str(scan.path) if scan.path else None, "part": scan.part_name, "mount": scan.mount})
+                      source={"archive": str(scan.path) if scan.path else None, "part": scan.part_name, "mount": scan.mount,
+                              "cad_sha256": cad.sha256},
+                      timings=timings)

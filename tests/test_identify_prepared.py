@@ -1,0 +1,105 @@
+"""``PreparedCad``: the CAD's search structures built once give the same inspection as building
+them per call, survive pickling (rebuilt lazily), and are built only once per object."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import trimesh
+
+from cvrepair_rs import archive, io
+from cvrepair_rs.errors import InputError
+from cvrepair_rs.identify import PreparedCad, identify
+
+
+@pytest.fixture(scope="module")
+def lump(simulated):
+    folder = simulated("clay_lump", seed=0)
+    scan = archive.read_scan(folder / "clay_lump.h5", load_truth=True)
+    poses = {"T_table_laser": scan.truth["T_table_laser"], "T_table_stage": scan.truth["T_table_stage"]}
+    return folder / "pipe.stl", scan, poses
+
+
+def _assert_same(a, b) -> None:
+    """Same inspection. Floats agree to 1e-9 (not bit for bit: the ICP's parallel reductions
+    may sum in another order from one call to the next, about 1e-15 mm)."""
+    assert len(a.defects) == len(b.defects) >= 1
+    for da, db in zip(a.defects, b.defects, strict=True):
+        assert da["kind"] == db["kind"] and da["n_points"] == db["n_points"]
+        for key in ("volume_mm3", "max_height_mm", "area_mm2", "near_sharp_edge_fraction"):
+            assert da[key] == pytest.approx(db[key], rel=1e-9, abs=1e-12), key
+        np.testing.assert_allclose(da["centroid_mm"], db["centroid_mm"], atol=1e-9)
+    for ia, ib in zip(a.defect_points, b.defect_points, strict=True):
+        np.testing.assert_array_equal(ia, ib)
+    np.testing.assert_allclose(a.registration["T_stage_part0"], b.registration["T_stage_part0"], atol=1e-12)
+    assert a.registration["iterations"] == b.registration["iterations"]
+    np.testing.assert_allclose(a.cloud.scalars["deviation"], b.cloud.scalars["deviation"], atol=1e-9)
+    np.testing.assert_array_equal(a.grid.label, b.grid.label)
+    assert [s["centroid_mm"][0] for s in a.suppressed] == pytest.approx([s["centroid_mm"][0] for s in b.suppressed])
+    assert a.thresholds["seed_threshold_mm"] == pytest.approx(b.thresholds["seed_threshold_mm"], rel=1e-9)
+    assert a.source["cad_sha256"] == b.source["cad_sha256"]
+
+
+def test_prepared_cad_gives_the_same_inspection_and_is_built_once(lump):
+    stl, scan, poses = lump
+    plain = identify(scan, None, stl, **poses)
+    cad = PreparedCad.from_mesh(stl)
+    assert cad.native_builds == 0, "the native mesh is built lazily"
+    first = identify(scan, None, cad, **poses)
+    second = identify(scan, None, cad, **poses)
+    assert cad.native_builds == 1, "a second identify rebuilt the CAD's BVH"
+    _assert_same(plain, first)
+    _assert_same(first, second)
+    # a trimesh loaded with vertex merging (the batch's way) gives the same inspection
+    _assert_same(plain, identify(scan, None, trimesh.load(stl, force="mesh"), **poses))
+    # the prepared CAD's cost lands in the first call only
+    assert second.timings["prepare_cad"] < plain.timings["prepare_cad"]
+    for phase in ("prepare_cad", "reconstruct", "register", "deviation", "segment"):
+        assert plain.timings[phase] > 0, phase
+    # and it is the defect the simulator put there
+    d = first.defects[0]
+    assert np.linalg.norm(np.asarray(d["centroid_mm"]) - scan.truth["defect_centroid_P"][0]) < 0.3
+
+
+def test_pickled_prepared_cad_rebuilds_lazily_and_agrees(lump):
+    stl, scan, poses = lump
+    cad = PreparedCad.from_mesh(stl).prepare()
+    assert cad.native_builds == 1
+    clone = pickle.loads(pickle.dumps(cad))
+    assert clone.sha256 == cad.sha256 and clone.native_builds == 0
+    np.testing.assert_array_equal(clone.sharp_edge_segments(30.0), cad.sharp_edge_segments(30.0))
+    _assert_same(identify(scan, None, cad, **poses), identify(scan, None, clone, **poses))
+    assert clone.native_builds == 1
+
+
+def test_content_hash_and_sharp_edges_do_not_depend_on_how_the_mesh_was_given(lump):
+    stl, _, _ = lump
+    verts, faces = io.load_mesh(stl)  # an STL: every triangle with its own three corners
+    by_path, by_arrays = PreparedCad.from_mesh(stl), PreparedCad.from_mesh((verts, faces))
+    assert by_path.sha256 == by_arrays.sha256
+    moved = verts.copy()
+    moved[0, 0] += 1e-6
+    assert PreparedCad(moved, faces).sha256 != by_path.sha256
+    # The pipe's end rims are sharp (90 deg). They used to be found only for a trimesh loaded
+    # with vertex merging, never for an STL path: the edges are looked up on merged vertices.
+    merged = trimesh.load(stl, force="mesh")
+    seg_path = by_path.sharp_edge_segments(30.0)
+    seg_tri = PreparedCad.from_mesh(merged).sharp_edge_segments(30.0)
+    assert seg_path.shape[0] == seg_tri.shape[0] > 100
+    r = np.hypot(seg_path[..., 1], seg_path[..., 2])
+    lo, hi = PreparedCad.from_mesh(merged).axis_radius_range_mm
+    assert np.all((np.abs(r - lo) < 1e-3) | (np.abs(r - hi) < 1e-3)), "sharp edges off the rims"
+    samples = by_path.sharp_edge_samples(30.0, 0.5)
+    gaps = np.linalg.norm(np.diff(samples, axis=0), axis=1)
+    assert np.median(gaps) <= 0.5 + 1e-9
+
+
+def test_bad_cad_arrays_are_refused_with_the_field_named():
+    with pytest.raises(InputError, match="faces must be"):
+        PreparedCad(np.zeros((3, 3)), np.zeros((0, 3), dtype=np.int64))
+    with pytest.raises(InputError, match="vertices must be"):
+        PreparedCad(np.zeros((3, 2)), np.array([[0, 1, 2]]))
+    with pytest.raises(InputError, match="cad_mesh"):
+        PreparedCad.from_mesh(42)
