@@ -49,18 +49,22 @@ def make_archives(root: Path, n: int, preset: str) -> tuple[list[Path], Path, Pa
     return archives, root / "calibration.json", cad
 
 
-def plain_loop(archives: list[Path], calibration: Path, cad: Path, out: Path) -> float:
-    """The same functions, called one archive after another in this process; seconds."""
+def plain_loop(archives: list[Path], calibration: Path, cad: Path, out: Path, prepared: bool = True) -> float:
+    """The same functions, called one archive after another in this process; seconds. With
+    ``prepared`` the CAD is prepared once (``PreparedCad``, as the batch's workers do), else
+    identify rebuilds its search structures from the trimesh for every archive."""
     import trimesh
 
     from cvrepair_rs.archive import read_scan
     from cvrepair_rs.calibrate import load_calibration
-    from cvrepair_rs.identify import identify
+    from cvrepair_rs.identify import PreparedCad, identify
     from cvrepair_rs.io import write_json
 
     t0 = time.perf_counter()
     calib = load_calibration(calibration)
     mesh = trimesh.load(cad, force="mesh")
+    if prepared:
+        mesh = PreparedCad.from_mesh(mesh)
     for p in archives:
         inspection = identify(read_scan(p), calib, mesh)
         write_json(out / p.stem / "defects.json", inspection.to_json())
@@ -82,8 +86,8 @@ def time_split(archives: list[Path], calibration: Path, cad: Path, out: Path) ->
     io = sum(ct for (f, _l, name), (_cc, _nc, _tt, ct, _) in stats.items()
              if (name == "read_scan" and f.endswith("archive.py"))
              or (name == "write_json" and f.endswith("io.py")))
-    # cProfile does not see a native class being constructed (identify builds the CAD's BVH,
-    # cvrepair_rs._native.Mesh, in every call): time that build apart and move it to Rust.
+    # cProfile does not see a native class being constructed (the loop's PreparedCad builds the
+    # CAD's BVH, cvrepair_rs._native.Mesh, once): time that build apart and move it to Rust.
     import numpy as np
     import trimesh
 
@@ -95,7 +99,7 @@ def time_split(archives: list[Path], calibration: Path, cad: Path, out: Path) ->
     t0 = time.perf_counter()
     _native.Mesh(v, f)
     mesh_build = time.perf_counter() - t0
-    rust += mesh_build * len(archives)
+    rust += mesh_build
     return {"total": total, "io": io, "rust": rust, "numpy": numpy_c, "mesh_build": mesh_build,
             "python": max(0.0, total - io - rust)}
 
@@ -118,9 +122,12 @@ def main() -> None:
           f"{time.perf_counter() - t0:.1f} s; {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f} (other jobs on the machine slow every figure below)")
 
+    rebuild_s = plain_loop(archives, calibration, cad, root / "loop_rebuild", prepared=False)
+    print(f"plain Python loop, CAD structures rebuilt per archive: {rebuild_s:6.2f} s  "
+          f"{len(archives) / rebuild_s * 60:6.1f} archives/min")
     loop_s = plain_loop(archives, calibration, cad, root / "loop")
     rate_loop = len(archives) / loop_s * 60
-    print(f"plain Python loop (in process, Rust pool on all cores): {loop_s:6.2f} s  "
+    print(f"plain Python loop (in process, Rust pool on all cores, CAD prepared once): {loop_s:6.2f} s  "
           f"{rate_loop:6.1f} archives/min")
     for workers in (1, 2):
         out = root / f"batch{workers}"
@@ -150,7 +157,7 @@ def main() -> None:
     print(f"time split of the plain loop under cProfile ({total:.2f} s): I/O "
           f"{split['io'] / total:4.0%}, Rust {split['rust'] / total:4.0%}, Python "
           f"{split['python'] / total:4.0%} (of which numpy's C loops {split['numpy'] / total:4.0%}); "
-          f"the CAD's BVH, rebuilt by identify for every archive, takes {split['mesh_build']:.2f} s each")
+          f"the CAD's BVH, built once, takes {split['mesh_build']:.2f} s")
     if args.keep is None:
         shutil.rmtree(root, ignore_errors=True)
 

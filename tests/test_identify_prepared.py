@@ -22,7 +22,7 @@ def lump(simulated):
     return folder / "pipe.stl", scan, poses
 
 
-def _assert_same(a, b) -> None:
+def _assert_same(a, b, same_arrays: bool = True) -> None:
     """Same inspection. Floats agree to 1e-9 (not bit for bit: the ICP's parallel reductions
     may sum in another order from one call to the next, about 1e-15 mm)."""
     assert len(a.defects) == len(b.defects) >= 1
@@ -39,7 +39,8 @@ def _assert_same(a, b) -> None:
     np.testing.assert_array_equal(a.grid.label, b.grid.label)
     assert [s["centroid_mm"][0] for s in a.suppressed] == pytest.approx([s["centroid_mm"][0] for s in b.suppressed])
     assert a.thresholds["seed_threshold_mm"] == pytest.approx(b.thresholds["seed_threshold_mm"], rel=1e-9)
-    assert a.source["cad_sha256"] == b.source["cad_sha256"]
+    # the content hash is of the arrays: a trimesh with merged vertices hashes otherwise
+    assert (a.source["cad_sha256"] == b.source["cad_sha256"]) is same_arrays
 
 
 def test_prepared_cad_gives_the_same_inspection_and_is_built_once(lump):
@@ -53,7 +54,7 @@ def test_prepared_cad_gives_the_same_inspection_and_is_built_once(lump):
     _assert_same(plain, first)
     _assert_same(first, second)
     # a trimesh loaded with vertex merging (the batch's way) gives the same inspection
-    _assert_same(plain, identify(scan, None, trimesh.load(stl, force="mesh"), **poses))
+    _assert_same(plain, identify(scan, None, trimesh.load(stl, force="mesh"), **poses), same_arrays=False)
     # the prepared CAD's cost lands in the first call only
     assert second.timings["prepare_cad"] < plain.timings["prepare_cad"]
     for phase in ("prepare_cad", "reconstruct", "register", "deviation", "segment"):
