@@ -122,14 +122,17 @@ def main() -> None:
         rows["small_gicp PLANE_ICP"] = run_small_gicp(src, tgt, "PLANE_ICP")
         rows["small_gicp GICP"] = run_small_gicp(src, tgt, "GICP")
         base = rows["cvrepair point_to_plane"][0]
-        print(f"  {'method':30s} {'time ms':>9s} {'ratio':>7s} {'iters':>6s} {'rot err deg':>12s} {'trans err mm':>13s}")
+        print(f"  {'method':30s} {'time ms':>9s} {'ratio':>7s} {'cpu/thr ms':>10s} {'ratio':>7s} {'iters':>6s} "
+              f"{'rot err deg':>12s} {'trans err mm':>13s}")
         for name, row in rows.items():
             if row is None:
                 continue
             t, T, iters = row
             ang, tr = error(T, truth)
-            print(f"  {name:30s} {t * 1e3:9.1f} {t / base:7.2f} {str(iters or '-'):>6s} {ang:12.5f} {tr:13.5f}")
-        print("  (ratio = time / cvrepair point_to_plane time; > 1 means cvrepair is faster)")
+            print(f"  {name:30s} {t.wall * 1e3:9.1f} {t.wall / base.wall:7.2f} {t.cpu / THREADS * 1e3:10.1f} "
+                  f"{t.cpu / base.cpu:7.2f} {str(iters or '-'):>6s} {ang:12.5f} {tr:13.5f}")
+        print("  (ratio = time / cvrepair point_to_plane time; > 1 means cvrepair is faster; cpu/thr = process CPU "
+              "time / threads, the wall time on idle cores)")
 
 
 if __name__ == "__main__":

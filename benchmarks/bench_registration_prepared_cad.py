@@ -36,7 +36,7 @@ def main() -> None:
     t0 = time.perf_counter()
     prepared = PreparedCad.from_mesh(stl).prepare()
     t_prepare = time.perf_counter() - t0
-    print(f"preset {args.preset}: {scan.n_profiles if hasattr(scan, 'n_profiles') else '?'} profiles, "
+    print(f"preset {args.preset}: {int(scan.truth['T_table_laser'].shape[0])} station(s), "
           f"CAD {prepared.faces.shape[0]} faces; Rust threads {_native.num_threads()}; "
           f"PreparedCad.from_mesh(path).prepare() {t_prepare:.3f} s (once)")
     cases = {"path": lambda: stl, "trimesh": lambda: trimesh.load(stl, force="mesh"), "PreparedCad": lambda: prepared}

@@ -25,7 +25,13 @@ import numpy as np
 import trimesh
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _foundation_timing import best_of  # noqa: E402
+from _foundation_timing import best_of as _best_of  # noqa: E402
+
+
+def best_of(fn, repeats):
+    """(best wall-clock time s, a result) of ``repeats`` runs."""
+    timing, out = _best_of(fn, repeats)
+    return timing.wall, out
 
 from cvrepair_rs import _native  # noqa: E402
 
