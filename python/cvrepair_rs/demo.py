@@ -301,12 +301,18 @@ def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     T_ts = np.asarray(ctx["calibration"]["T_table_stage"], float)
     T_sp = np.asarray(ctx["inspection"].registration["T_stage_part0"], float)
 
+    # Inside the loop the planner's scallops are what stays of the defect: plan finer than a
+    # one-off plan (the 99 % removal goal leaves about 0.013 mm on average over the lump).
+    prm0 = ctx["cfg"].plan
+    loop_tol = min(float(prm0.coverage_tol_mm), float(ctx["cfg"].loop.coverage_tol_mm))
+    loop_plan_params = prm0.model_copy(update={"coverage_tol_mm": loop_tol})
+
     def planner(grid: Any, nominal_radius: np.ndarray, excess: np.ndarray) -> Any:
         hf = plan.HeightFieldInput(grid.phi0, grid.dphi, grid.x0, grid.dx, np.ascontiguousarray(nominal_radius),
                                    np.ascontiguousarray(excess))
         try:
             tp = plan.plan_height_field(hf, cad_mesh=cad_native, cad_x_range_mm=x_range, T_robot_table=T_rt,
-                                        T_table_stage=T_ts, T_stage_part0=T_sp, params=ctx["cfg"].plan)
+                                        T_table_stage=T_ts, T_stage_part0=T_sp, params=loop_plan_params)
         except PlanningError as exc:
             if "nothing to cut" in str(exc):
                 prm = ctx["cfg"].plan
