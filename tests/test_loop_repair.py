@@ -11,17 +11,13 @@ import pytest
 from cvrepair_rs import repair_loop as rl
 from cvrepair_rs.config import config_from_dict
 
-# Finer finishing scallops than the planner default (a coverage tolerance of 0.02 mm instead
-# of 0.05 mm): the 99 % goal leaves an average of about 0.013 mm over the lump footprint.
-TEST_CONFIG = {"plan": {"coverage_tol_mm": 0.02}, "loop": {"finish_margin_mm": 0.01}}
-
-
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     from cvrepair_rs.demo import run_demo
 
     out = tmp_path_factory.mktemp("demo")
-    return run_demo(out, scene="paper", seed=0, config=config_from_dict(TEST_CONFIG))
+    # The DEFAULT configuration: what a user runs first must meet the goals.
+    return run_demo(out, scene="paper", seed=0, config=config_from_dict({}))
 
 
 def test_loop_removes_the_defect_without_gouging(demo_run) -> None:

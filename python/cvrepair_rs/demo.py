@@ -220,6 +220,10 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
 
     cfg = ctx["cfg"]
     lp = cfg.loop
+    he_rot = handeye_rotation_uncertainty_deg(ctx["handeye"])
+    if he_rot is not None and he_rot > lp.rotation_allowance_deg:
+        lp = lp.model_copy(update={"rotation_allowance_deg": he_rot})
+    ctx["rotation_allowance_deg"] = lp.rotation_allowance_deg
     cell = Cell(ctx["sim_cfg"], seed=ctx["seed"])
     part = cell.part("pipe")
     truth = rl.StockTruth.from_meshes(part.mesh, ctx["cad"], 0.0, float(part.length_mm),
@@ -278,6 +282,21 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
     return (f"{len(result.iterations) - 1} iteration(s), {'converged' if result.converged else 'NOT converged'}: "
             f"true max excess {last.true_max_excess_mm:.3f} mm, gouge {last.true_max_gouge_mm:.3f} mm, "
             f"removed {100 * last.true_removed_fraction:.2f} %")
+
+
+def handeye_rotation_uncertainty_deg(he: dict[str, Any]) -> float | None:
+    """A conservative bound on the eye-to-hand rotation error (deg): the largest leave-one-out
+    marker error (mm) over the markers' RMS lever arm about their centroid (mm, robot frame).
+    None when the result lacks the figures."""
+    pts = [m.get("commanded_R_mm") for m in he.get("markers", []) if m.get("used", True)]
+    loo = he.get("loo_max_mm")
+    if loo is None or len(pts) < 3:
+        return None
+    c = np.asarray(pts, dtype=np.float64)
+    lever = float(np.sqrt(((c - c.mean(axis=0)) ** 2).sum(axis=1).mean()))
+    if not (lever > 0 and math.isfinite(float(loo))):
+        return None
+    return math.degrees(float(loo) / lever)
 
 
 def _cloud_deviation(insp: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -75,6 +75,7 @@ class LoopParams(BaseModel):
     fit_drift: bool = Field(False, description="also fit a linear drift of the under-cut along x (a rotation error of the eye-to-hand transform); off by default: the chip varies along a line too, and a spurious drift gouges")
     min_chip_mm2: float = Field(0.02, ge=0, description="points whose predicted chip is below this are never commanded deeper, mm^2")
     air_lift_mm: float = Field(0.1, ge=0, le=1, description="points with no predicted chip are lifted this much above the target (tool-tilt rim allowance), mm")
+    rotation_allowance_deg: float = Field(0.3, ge=0, le=5, description="allowance for the eye-to-hand rotation error: points beyond the axial span where the under-cut was measured are lifted by tan(this) per mm beyond it (the demo derives it from the hand-eye leave-one-out residuals when they are larger), deg")
     min_estimation_depth_mm: float = Field(0.15, ge=0, description="a cell enters the under-cut estimate only where the plan removes more than this (and 1.5 b + 0.05), mm")
     segment_mm: float = Field(3.0, gt=0, le=50, description="passes are split into segments this long for prediction, estimation and compensation, mm")
     min_layer_depth_mm: float = Field(0.25, ge=0, description="a roughing layer that would remove less than this is skipped for the next layer, mm")
@@ -613,6 +614,14 @@ Mill = Callable[[list[LoopPass], Any], list[Any]]
 Rescan = Callable[[], Any]
 
 
+def _beyond_span(x_mm: np.ndarray, span: tuple[float, float]) -> np.ndarray:
+    """Distance (mm) of each axial position outside ``span`` (0 inside)."""
+    lo, hi = span
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return np.zeros_like(x_mm)
+    return np.maximum(np.maximum(lo - x_mm, x_mm - hi), 0.0)
+
+
 def _shift_pass(ps: LoopPass, depth_mm: np.ndarray) -> LoopPass:
     """The pass commanded ``depth_mm`` (per point) deeper along its robot-frame tool axis."""
     axes = ps.axes_R / np.linalg.norm(ps.axes_R, axis=1, keepdims=True)
@@ -824,6 +833,12 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
                 # mill (an eye-to-hand rotation error) dips below its centre, and it would do so
                 # on the finished surface around the repair, where the lines run out.
                 c = np.where(chip < p.min_chip_mm2, np.minimum(c, 0.0) - p.air_lift_mm, c)
+                # The under-cut model was measured over an axial span; beyond it an eye-to-hand
+                # rotation error tilts the part's axis in the robot frame, so a line running on
+                # past the measured stock (its lead-out over a finished surface) drifts deeper
+                # by up to tan(allowance) per mm: lift it by that much, never deeper.
+                beyond = _beyond_span(np.asarray(ps.points_P)[:, 0], model.x_span_mm)
+                c = c - math.tan(math.radians(p.rotation_allowance_deg)) * beyond
                 c = np.clip(c, -p.max_compensation_mm, p.max_compensation_mm)
             comp_pts.append(c)
             commanded.append(_shift_pass(ps, c) if np.any(c != 0.0) else ps)
