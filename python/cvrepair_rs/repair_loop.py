@@ -66,7 +66,7 @@ class LoopParams(BaseModel):
     measure_cell_mm: float = Field(1.5, gt=0, le=10, description="cell of the rescan's per-cell medians (a few scanner points each), mm")
     rescan_mesh_step_mm: float = Field(0.3, gt=0, le=5, description="pitch of the stock mesh the simulated scanner rescans, mm")
     first_pass_offset_mm: float = Field(0.5, ge=0, le=5, description="the first milling iteration stops this far above nominal (uncertainty margin), mm")
-    finish_margin_mm: float = Field(0.01, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
+    finish_margin_mm: float = Field(0.005, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
     coverage_tol_mm: float = Field(0.02, gt=0, le=1, description="the planner's coverage tolerance inside the loop (finer than a one-off plan's: the scallops it leaves are what stays of the defect), mm; the smaller of this and plan.coverage_tol_mm is used")
     compensation: bool = Field(True, description="correct each pass's depth by the under-cut model fitted on the rescans")
     compensation_gain: float = Field(1.0, gt=0, le=1, description="share of the predicted under-cut added to the command")
@@ -833,12 +833,20 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
                 # mill (an eye-to-hand rotation error) dips below its centre, and it would do so
                 # on the finished surface around the repair, where the lines run out.
                 c = np.where(chip < p.min_chip_mm2, np.minimum(c, 0.0) - p.air_lift_mm, c)
-                # The under-cut model was measured over an axial span; beyond it an eye-to-hand
-                # rotation error tilts the part's axis in the robot frame, so a line running on
-                # past the measured stock (its lead-out over a finished surface) drifts deeper
-                # by up to tan(allowance) per mm: lift it by that much, never deeper.
-                beyond = _beyond_span(np.asarray(ps.points_P)[:, 0], model.x_span_mm)
-                c = c - math.tan(math.radians(p.rotation_allowance_deg)) * beyond
+                # The under-cut model's level was measured about x_ref over an axial span; an
+                # eye-to-hand rotation error tilts the part's axis in the robot frame, so a line
+                # drifts deeper by up to tan(allowance) per mm away from there. Where the line
+                # runs over a finished surface (no chip: its lead-in/out) lifting costs nothing:
+                # lift by the whole drift from x_ref. Where it cuts, only beyond the measured
+                # span (the next rescan measures it there).
+                x_pts = np.asarray(ps.points_P)[:, 0]
+                rate = math.tan(math.radians(p.rotation_allowance_deg))
+                # (Only at air points whose neighbours are in air too, so the ramp up lies wholly
+                # over the finished surface and leaves no material at the end of the cut.)
+                air = chip < p.min_chip_mm2
+                deep_air = air & np.r_[air[1:], True] & np.r_[True, air[:-1]]
+                drift = np.where(deep_air, np.abs(x_pts - model.x_ref_mm), _beyond_span(x_pts, model.x_span_mm))
+                c = c - rate * drift
                 c = np.clip(c, -p.max_compensation_mm, p.max_compensation_mm)
             comp_pts.append(c)
             commanded.append(_shift_pass(ps, c) if np.any(c != 0.0) else ps)
