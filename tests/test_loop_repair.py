@@ -35,6 +35,17 @@ def test_loop_removes_the_defect_without_gouging(demo_run) -> None:
     last = its[-1]
     assert last["measured_max_excess_mm"] <= demo_run.summary["tolerance_mm"]
     assert abs(last["measured_max_excess_mm"] - last["true_max_excess_mm"]) < 0.05
+    # The loop's allowance for the eye-to-hand rotation error (lifting lead-outs over the
+    # finished surface) bounds the true error of the estimate it was given.
+    he = demo_run.summary["handeye"]
+    assert he["loop_rotation_allowance_deg"] >= he["T_robot_table_error"]["rotation_deg"], he
+    assert he["rotation_uncertainty_deg"] > 0
+
+
+def test_rotation_allowance_lifts_only_beyond_the_measured_span() -> None:
+    x = np.array([10.0, 20.0, 35.0, 50.0, 62.0])
+    np.testing.assert_allclose(rl._beyond_span(x, (20.0, 50.0)), [10.0, 0.0, 0.0, 0.0, 12.0])
+    np.testing.assert_allclose(rl._beyond_span(x, (-math.inf, math.inf)), 0.0)
 
 
 def test_summary_holds_the_papers_figures(demo_run) -> None:
