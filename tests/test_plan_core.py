@@ -120,3 +120,26 @@ def test_bad_height_fields_and_parameters_are_named() -> None:
     flat = HeightFieldInput(hf.phi0, hf.dphi, hf.x0, hf.dx, hf.nominal_radius_mm, np.zeros_like(hf.excess_mm))
     with pytest.raises(PlanningError, match="nothing to cut"):
         plan_height_field(flat, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4), T_stage_part0=np.eye(4))
+
+
+def test_excess_straddling_phi_zero_plans_as_one_patch() -> None:
+    # A full-turn field whose blob sits on the seam (rows 0 and n-1): planned as one patch,
+    # like the same blob in the middle of the rows.
+    grid = 0.4
+    n_phi = int(round(2 * math.pi * R / grid))
+    dphi = 2 * math.pi / n_phi
+    xs = np.arange(40.0, 80.0, grid)
+    phis = np.arange(n_phi) * dphi
+    PH, X = np.meshgrid(phis, xs, indexing="ij")
+    rel = (PH + math.pi) % (2 * math.pi) - math.pi
+    h = 3.0 * np.exp(-((rel * R) ** 2 + (X - 60.0) ** 2) / (2 * 4.0**2))
+    h[h < 0.01] = 0.0
+    hf = HeightFieldInput(0.0, dphi, xs[0], grid, np.full(h.shape, R), h)
+    assert h[0].any() and h[-1].any()
+    tp = plan_height_field(hf, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4),
+                           T_stage_part0=np.eye(4))
+    assert tp.checks["gouge"]["passed"] and tp.checks["coverage"]["passed"] and tp.checks["collision"]["passed"]
+    # Every line lies within the blob's angular extent about phi = 0 (none a turn away).
+    for q in tp.passes:
+        phi = np.arctan2(q["points_mm"][:, 2], q["points_mm"][:, 1])
+        assert np.all(np.abs(phi) < 0.7), phi

@@ -481,6 +481,7 @@ def plan_height_field(
     or the feed limits are infeasible.
     """
     p = params or PlanParams()
+    hf = _seam_outside_excess(hf)
     frames = CellFrames(check_transform(T_robot_table, "T_robot_table"), check_transform(T_table_stage, "T_table_stage"),
                         check_transform(T_stage_part0, "T_stage_part0"))
     cad_x = cad_x_range_mm if cad_x_range_mm is not None else _cad_x_range(cad_mesh)
@@ -529,6 +530,27 @@ def plan_height_field(
     cycle += link_time
     return ToolPath(passes=passes, links=links, checks=checks, cycle_time_s=float(cycle), params=p, frames=frames,
                     height_field=hf, remaining_mm=np.asarray(rep["remaining_mm"]), report=rep)
+
+
+def _seam_outside_excess(hf: HeightFieldInput) -> HeightFieldInput:
+    """The same field with its rows rolled (``phi0`` moved by whole rows) so that, on a field
+    covering the full turn, the first/last row falls in the middle of the widest band of rows
+    without excess. The generator treats rows as a linear range of angles: excess straddling the
+    seam would read as two patches a whole turn apart (links the long way round)."""
+    n_phi = hf.excess_mm.shape[0]
+    full_turn = abs(n_phi * hf.dphi - 2 * math.pi) < 0.5 * abs(hf.dphi)
+    rows = np.asarray(hf.excess_mm > 0).any(axis=1)
+    if not full_turn or not rows.any() or rows.all() or not (rows[0] and rows[-1]):
+        return hf
+    empty = np.r_[~rows, ~rows]
+    best_len = best_end = run = 0
+    for k, e in enumerate(empty):
+        run = run + 1 if e else 0
+        if run > best_len:
+            best_len, best_end = run, k
+    start = int((best_end - min(best_len, n_phi) // 2) % n_phi)
+    return HeightFieldInput(hf.phi0 + start * hf.dphi, hf.dphi, hf.x0, hf.dx, np.roll(hf.nominal_radius_mm, -start, axis=0),
+                            np.roll(hf.excess_mm, -start, axis=0))
 
 
 def _cad_x_range(cad_mesh: Any) -> tuple[float, float]:
