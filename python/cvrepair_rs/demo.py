@@ -220,6 +220,10 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
 
     cfg = ctx["cfg"]
     lp = cfg.loop
+    he_rot = handeye_rotation_uncertainty_deg(ctx["handeye"])
+    if he_rot is not None and he_rot > lp.rotation_allowance_deg:
+        lp = lp.model_copy(update={"rotation_allowance_deg": he_rot})
+    ctx["rotation_allowance_deg"] = lp.rotation_allowance_deg
     cell = Cell(ctx["sim_cfg"], seed=ctx["seed"])
     part = cell.part("pipe")
     truth = rl.StockTruth.from_meshes(part.mesh, ctx["cad"], 0.0, float(part.length_mm),
@@ -280,6 +284,21 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
             f"removed {100 * last.true_removed_fraction:.2f} %")
 
 
+def handeye_rotation_uncertainty_deg(he: dict[str, Any]) -> float | None:
+    """A conservative bound on the eye-to-hand rotation error (deg): the largest leave-one-out
+    marker error (mm) over the markers' RMS lever arm about their centroid (mm, robot frame).
+    None when the result lacks the figures."""
+    pts = [m.get("commanded_R_mm") for m in he.get("markers", []) if m.get("used", True)]
+    loo = he.get("loo_max_mm")
+    if loo is None or len(pts) < 3:
+        return None
+    c = np.asarray(pts, dtype=np.float64)
+    lever = float(np.sqrt(((c - c.mean(axis=0)) ** 2).sum(axis=1).mean()))
+    if not (lever > 0 and math.isfinite(float(loo))):
+        return None
+    return math.degrees(float(loo) / lever)
+
+
 def _cloud_deviation(insp: Any) -> tuple[np.ndarray, np.ndarray]:
     cloud = insp.cloud
     if "deviation" not in cloud.scalars:
@@ -301,12 +320,18 @@ def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     T_ts = np.asarray(ctx["calibration"]["T_table_stage"], float)
     T_sp = np.asarray(ctx["inspection"].registration["T_stage_part0"], float)
 
+    # Inside the loop the planner's scallops are what stays of the defect: plan finer than a
+    # one-off plan (the 99 % removal goal leaves about 0.013 mm on average over the lump).
+    prm0 = ctx["cfg"].plan
+    loop_tol = min(float(prm0.coverage_tol_mm), float(ctx["cfg"].loop.coverage_tol_mm))
+    loop_plan_params = prm0.model_copy(update={"coverage_tol_mm": loop_tol})
+
     def planner(grid: Any, nominal_radius: np.ndarray, excess: np.ndarray) -> Any:
         hf = plan.HeightFieldInput(grid.phi0, grid.dphi, grid.x0, grid.dx, np.ascontiguousarray(nominal_radius),
                                    np.ascontiguousarray(excess))
         try:
             tp = plan.plan_height_field(hf, cad_mesh=cad_native, cad_x_range_mm=x_range, T_robot_table=T_rt,
-                                        T_table_stage=T_ts, T_stage_part0=T_sp, params=ctx["cfg"].plan)
+                                        T_table_stage=T_ts, T_stage_part0=T_sp, params=loop_plan_params)
         except PlanningError as exc:
             if "nothing to cut" in str(exc):
                 prm = ctx["cfg"].plan
@@ -385,7 +410,9 @@ def _summary(ctx: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
         "compensation": comp,
         "defects": insp.to_json().get("defects", []),
         "defect_truth": {k: _plain(pipe_truth.get(k)) for k in ("defect_volume_mm3", "defect_max_height_mm", "defect_centroid_P")},
-        "handeye": {"rms_residual_mm": _handeye_rms(he), "T_robot_table_error": he_truth},
+        "handeye": {"rms_residual_mm": _handeye_rms(he), "T_robot_table_error": he_truth,
+                    "rotation_uncertainty_deg": handeye_rotation_uncertainty_deg(he),
+                    "loop_rotation_allowance_deg": ctx.get("rotation_allowance_deg")},
         "paper_cut": cut.__dict__,
         "loop": {**loop.to_json(), "initial": ctx["loop_before"],
                  "final": {"true_max_excess_mm": last.true_max_excess_mm, "true_max_gouge_mm": last.true_max_gouge_mm,
