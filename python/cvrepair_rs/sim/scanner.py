@@ -257,7 +257,15 @@ def scan_profiles(
     false_feat[out] = 0
     # a point moved by an artefact but still on the real surface (e.g. a mixed pixel next to a
     # wall) is neither a spike nor a verifiable surface point: it is in no mask
-    support &= ~touched & ~out
+    # Verifiable means verifiable by untouched neighbours on the same surface: runs are recounted
+    # with every point an artefact moved (or that went out of range) as a break, so a 3-pixel
+    # hole floor whose third pixel became a mixed pixel leaves 2 unverifiable points, not 2
+    # "supported" ones (a filter cannot tell two lone points from a pair of spikes).
+    intact = valid & ~touched & ~out
+    brk2 = ~(intact[:, :-1] & intact[:, 1:]) | step
+    run2 = np.concatenate([np.zeros((M, 1), dtype=np.int64), np.cumsum(brk2, axis=1)], axis=1) + np.arange(M)[:, None] * P
+    length2 = np.bincount(run2[intact], minlength=M * P)
+    support &= intact & (length2[run2] >= 3)
     edge[~support] = 0
     intensity = None
     if cfg.intensity:

@@ -151,6 +151,11 @@ const MIN_TX: f64 = 0.05;
 /// many standard errors.
 const CURVATURE_T: f64 = 2.5;
 
+/// Sizes of the support sets the mixed-pixel test needs: one side a level of at least
+/// `MIXED_LEVEL_N` points, the other at least `MIXED_SHORT_N` (a hole floor seen by 2 pixels).
+const MIXED_LEVEL_N: usize = 4;
+const MIXED_SHORT_N: usize = 2;
+
 /// Neighbours per side in the two-sided (interpolating) fit.
 const UNION_PER_SIDE: usize = 4;
 
@@ -165,6 +170,8 @@ struct SidePrediction {
     bias: f64,
     /// Points in the support set.
     n: usize,
+    /// Whether the support set holds the side's nearest neighbour.
+    nearest: bool,
 }
 
 /// Fit a side's points (relative to the tested point at the origin) with one smooth curve: a
@@ -216,7 +223,7 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
     let line_fits = max_w <= tol;
     let line = |bias: f64| {
         let h = 1.0 / nf + tq * tq / l_max;
-        SidePrediction { residual: depth_sign * wq / atx, se: (1.0 + h).sqrt(), bias, n }
+        SidePrediction { residual: depth_sign * wq / atx, se: (1.0 + h).sqrt(), bias, n, nearest: true }
     };
     if n < 4 {
         if !line_fits {
@@ -272,7 +279,7 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
         }
     }
     let h = (x0.transpose() * inv * x0)[0].max(0.0);
-    Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n })
+    Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n, nearest: true })
 }
 
 /// The support set of a side (neighbours nearest first, relative to the tested point) and its
@@ -300,7 +307,7 @@ fn side_prediction(side: &[(f64, f64)], p: &SpikeParams) -> Option<SidePredictio
                 }
             }
             if let Some(f) = fit_side(&buf[..m], p) {
-                return Some(f);
+                return Some(SidePrediction { nearest: skip != 0, ..f });
             }
         }
     }
@@ -326,7 +333,11 @@ fn keep_point(left: Option<SidePrediction>, right: Option<SidePrediction>, p: &S
         (None, None) => false,
         (Some(f), None) | (None, Some(f)) => supports(&f),
         (Some(l), Some(r)) => {
-            let between = l.residual * r.residual < 0.0 && far(&l) && far(&r);
+            // a level is told by 4 points or more that include the nearest neighbour; a shorter
+            // set (a hole floor seen by 3 pixels, one of them mixed) may itself be tilted
+            let level = |f: &SidePrediction, n: usize| f.n >= n && f.nearest;
+            let levels = (level(&l, MIXED_LEVEL_N) && level(&r, MIXED_SHORT_N)) || (level(&l, MIXED_SHORT_N) && level(&r, MIXED_LEVEL_N));
+            let between = levels && l.residual * r.residual < 0.0 && far(&l) && far(&r);
             !between && (supports(&l) || supports(&r))
         }
     }
@@ -395,6 +406,7 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             both[..ul].copy_from_slice(&left[..ul]);
             both[ul..ul + ur].copy_from_slice(&right[..ur]);
             if let Some(f) = fit_side(&both[..ul + ur], p) {
+                if std::env::var("SPIKE_DEBUG").ok().and_then(|v| v.parse::<usize>().ok()) == Some(j) { eprintln!("union {f:?}"); }
                 keep[j] = supported_by(&f, p);
                 continue;
             }
@@ -409,7 +421,8 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             }
         }
         let fr = side_prediction(&right[..nr], p);
-        let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 2);
+        if std::env::var("SPIKE_DEBUG").ok().and_then(|v| v.parse::<usize>().ok()) == Some(j) { eprintln!("L {fl:?}\nR {fr:?}"); }
+        let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 3 || !f.nearest);
         keep[j] = keep_point(fl, fr, p)
             || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
     }
