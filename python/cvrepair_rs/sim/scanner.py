@@ -76,6 +76,42 @@ def _refine_cylinder(o: np.ndarray, d: np.ndarray, toi: np.ndarray, radius: floa
     return np.where(good, t, toi)
 
 
+def _confirm_steps(step: np.ndarray, origin: np.ndarray, R: np.ndarray, mesh: _native.Mesh, e_L: np.ndarray,
+                   xi: np.ndarray, cfg: ScannerConfig, max_toi: float) -> np.ndarray:
+    """Keep only the candidate steps (pairs (p, p+1) whose depths jump beyond the trapezoid
+    prediction) where the surface really is discontinuous between the two rays: 33 sub-rays
+    across the pair trace the section, and a step needs one gap between consecutive sub-ray hits
+    larger than ``step_threshold_mm`` and 4x the median gap, a corner (the surface normal turns
+    by more than 30 degrees between consecutive sub-rays: a lit wall), or a sub-ray that
+    misses. Near a
+    silhouette the trapezoid rule fails on a continuous, steep surface (its third derivative
+    grows without bound); a spot there straddles no depth discontinuity, so no mixed pixel."""
+    mm, pp = np.nonzero(step)
+    if mm.size == 0:
+        return step
+    S = 33
+    u = np.linspace(0.0, 1.0, S)
+    xr = xi[pp][:, None] + u[None, :] * cfg.x_pitch_mm
+    dl = np.stack([xr, np.zeros_like(xr), np.full_like(xr, -cfg.standoff_mm)], -1)
+    dl /= np.linalg.norm(dl, axis=-1, keepdims=True)
+    dp = np.einsum("nij,nsj->nsi", R[mm], dl).reshape(-1, 3)
+    op = np.repeat(origin[mm], S, axis=0)
+    t2, _, nrm = _native.cast_rays(mesh, np.ascontiguousarray(op), np.ascontiguousarray(dp), max_toi)
+    hl = e_L[None, None, :] + np.where(np.isfinite(t2), t2, np.nan).reshape(-1, S)[..., None] * dl
+    gap = np.linalg.norm(np.diff(hl[..., [0, 2]], axis=1), axis=-1)  # (n, S-1), NaN at misses
+    miss = ~np.isfinite(gap).all(axis=1)
+    g = np.where(np.isfinite(gap), gap, 0.0)
+    big = g.max(axis=1)
+    med = np.median(g, axis=1)
+    # a corner (a lit wall between two levels) is a step too: the normal turns sharply
+    nr = np.where(np.isfinite(nrm), nrm, 0.0).reshape(-1, S, 3)
+    turn = np.einsum("nsi,nsi->ns", nr[:, :-1], nr[:, 1:]).min(axis=1)
+    real = miss | (turn < np.cos(np.radians(30.0))) | ((big > cfg.step_threshold_mm) & (big > 4.0 * med))
+    out = step.copy()
+    out[mm[~real], pp[~real]] = False
+    return out
+
+
 def scan_profiles(
     part: Part,
     mesh: _native.Mesh,
@@ -161,6 +197,7 @@ def scan_profiles(
     # real discontinuities exceed the threshold
     mis = np.abs(dz - dx * 0.5 * (slope[:, :-1] + slope[:, 1:]))
     step = pair & (mis > cfg.step_threshold_mm)
+    step = _confirm_steps(step, origin, R, mesh, e_L, xi, cfg, max_toi)
     cos_turn = np.einsum("mpi,mpi->mp", n_L[:, :-1], n_L[:, 1:])
     acute = pair & ~step & (cos_turn < np.cos(np.radians(cfg.false_feature_angle_deg)))
     # Smooth runs: consecutive valid columns with no step between. A point in a run of >= 3 has

@@ -406,7 +406,6 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             both[..ul].copy_from_slice(&left[..ul]);
             both[ul..ul + ur].copy_from_slice(&right[..ur]);
             if let Some(f) = fit_side(&both[..ul + ur], p) {
-                if std::env::var("SPIKE_DEBUG").ok().and_then(|v| v.parse::<usize>().ok()) == Some(j) { eprintln!("union {f:?}"); }
                 keep[j] = supported_by(&f, p);
                 continue;
             }
@@ -421,7 +420,6 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             }
         }
         let fr = side_prediction(&right[..nr], p);
-        if std::env::var("SPIKE_DEBUG").ok().and_then(|v| v.parse::<usize>().ok()) == Some(j) { eprintln!("L {fl:?}\nR {fr:?}"); }
         let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 3 || !f.nearest);
         keep[j] = keep_point(fl, fr, p)
             || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
