@@ -37,11 +37,13 @@ class FilterParams(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     spikes: bool = Field(True, description="remove spikes and mixed pixels along each profile")
-    spike_window: int = Field(4, ge=2, le=32, description="valid neighbours fitted on each side")
+    spike_window: int = Field(10, ge=2, le=32, description="valid neighbours fitted on each side")
     spike_noise_mm: float | None = Field(None, gt=0, description="depth noise std; None = archive z_resolution_mm / 2")
-    spike_k_sigma: float = Field(4.0, gt=0, description="support threshold in noise standard deviations")
-    spike_floor_mm: float = Field(0.05, ge=0, description="smallest support threshold, mm")
-    spike_max_index_span: int = Field(12, ge=2, description="neighbours searched within this many columns")
+    spike_k_sigma: float = Field(4.5, gt=0, description="isolated-spike support threshold in standard errors")
+    spike_k_mixed: float = Field(2.5, gt=0, description="mixed-pixel threshold (a point between two disagreeing sides), standard errors")
+    spike_floor_mm: float = Field(0.02, ge=0, description="smallest support threshold (model error), mm")
+    spike_min_radius_mm: float = Field(10.0, ge=0, description="smallest radius of curvature of real surfaces in a profile, mm (0 = no bound)")
+    spike_max_index_span: int = Field(16, ge=2, description="neighbours searched within this many columns")
     outliers: bool = Field(False, description="statistical outlier removal on the 3-D cloud")
     outlier_k: int = Field(16, ge=2)
     outlier_std_ratio: float = Field(3.0, gt=0)
@@ -154,7 +156,8 @@ def spike_keep_mask(scan: Scan, filters: FilterParams | None = None) -> np.ndarr
     if x.dtype != z.dtype:
         z = z.astype(x.dtype)
     keep = _native.spike_filter(np.ascontiguousarray(x), np.ascontiguousarray(z), noise, f.spike_k_sigma,
-                                f.spike_floor_mm, f.spike_window, f.spike_max_index_span)
+                                f.spike_floor_mm, f.spike_window, f.spike_max_index_span, f.spike_k_mixed,
+                                f.spike_min_radius_mm)
     return np.asarray(keep, dtype=bool).reshape(x.shape)
 
 

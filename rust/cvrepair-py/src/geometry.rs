@@ -441,7 +441,7 @@ fn transform_points<'py>(
 /// released.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (x, z, noise_mm, k_sigma = 4.5, floor_mm = 0.02, window = 6, max_index_span = 12, k_mixed = 2.5, min_radius_mm = 10.0))]
+#[pyo3(signature = (x, z, noise_mm, k_sigma = 4.5, floor_mm = 0.02, window = 10, max_index_span = 16, k_mixed = 2.5, min_radius_mm = 10.0))]
 fn spike_filter<'py>(
     py: Python<'py>,
     x: &Bound<'py, PyAny>,

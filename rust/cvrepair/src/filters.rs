@@ -93,13 +93,13 @@ pub struct SpikeParams {
 impl Default for SpikeParams {
     fn default() -> Self {
         SpikeParams {
-            window: 6,
+            window: 10,
             noise_mm: 0.05,
             k_sigma: 4.5,
             k_mixed: 2.5,
             floor_mm: 0.02,
             min_radius_mm: 10.0,
-            max_index_span: 12,
+            max_index_span: 16,
         }
     }
 }
