@@ -206,24 +206,34 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
     let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
     let norm = (u * u + v * v).sqrt();
     let (tx, tz) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
-    // frame: t along the line, w across (normal (-tz, tx), its z component is tx)
-    let local = |q: (f64, f64)| {
+    // principal frame: t along the line, w across (normal (-tz, tx), whose z component is tx);
+    // centred, so sum t = sum w = sum t w = 0 and the least-squares line is w = 0
+    let mut tw = [(0.0, 0.0); 2 * MAX_WINDOW];
+    let (mut s3, mut s4, mut sw2, mut max_w) = (0.0, 0.0, 0.0, 0.0f64);
+    for (k, q) in points.iter().enumerate() {
         let (dx, dz) = (q.0 - mx, q.1 - mz);
-        (tx * dx + tz * dz, -tz * dx + tx * dz)
-    };
+        let (t, w) = (tx * dx + tz * dz, -tz * dx + tx * dz);
+        tw[k] = (t, w);
+        let t2 = t * t;
+        s3 += t2 * t;
+        s4 += t2 * t2;
+        sw2 += w * t2;
+        max_w = max_w.max(w.abs());
+    }
+    let s2 = l_max;
+    let (tq, wq) = (-(tx * mx + tz * mz), tz * mx - tx * mz);
     let atx = tx.abs().max(MIN_TX);
     let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
     // perpendicular tolerance for the set's own points: depth tolerance seen across the line
     let tol = (FIT_K * p.noise_mm).max(p.floor_mm) * atx;
-    let (tq, wq) = local((0.0, 0.0));
-    let mut max_w: f64 = 0.0;
-    for q in points {
-        max_w = max_w.max(local(*q).1.abs());
-    }
     let line_fits = max_w <= tol;
-    let line = |bias: f64| {
-        let h = 1.0 / nf + tq * tq / l_max;
-        SidePrediction { residual: depth_sign * wq / atx, se: (1.0 + h).sqrt(), bias, n, nearest: true }
+    let h_line = 1.0 / nf + tq * tq / s2;
+    let line = |bias: f64| SidePrediction {
+        residual: depth_sign * wq / atx,
+        se: (1.0 + h_line).sqrt(),
+        bias,
+        n,
+        nearest: true,
     };
     if n < 4 {
         if !line_fits {
@@ -234,51 +244,43 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
         // hat weights of the prediction
         let mut bias = 0.0;
         if p.min_radius_mm > 0.0 {
-            let mut s = 0.0;
-            for q in points {
-                let ti = local(*q).0;
-                s += (1.0 / nf + tq * ti / l_max) * (ti - tq) * (ti - tq);
+            let mut sum = 0.0;
+            for &(ti, _) in &tw[..n] {
+                sum += (1.0 / nf + tq * ti / s2) * (ti - tq) * (ti - tq);
             }
-            bias = s.abs() / (2.0 * p.min_radius_mm) / atx;
+            bias = sum.abs() / (2.0 * p.min_radius_mm) / atx;
         }
         return Some(line(bias));
     }
-    let mut xtx = Matrix3::zeros();
-    let mut xtw = Vector3::zeros();
-    for q in points {
-        let (t, w) = local(*q);
-        let row = Vector3::new(1.0, t, t * t);
-        xtx += row * row.transpose();
-        xtw += row * w;
-    }
-    let Some(inv) = xtx.try_inverse() else {
+    // the parabola w = a0 + a1 t + c t^2 by the residual r = t^2 - m2 - beta t of t^2 on (1, t):
+    // c = sum w r / sum r^2 = sum w t^2 / sum r^2 (w is orthogonal to 1 and t), its prediction
+    // at t_q is c g with g = t_q^2 - m2 - beta t_q, and its leverage h_line + g^2 / sum r^2
+    let m2 = s2 / nf;
+    let beta = s3 / s2;
+    let srr = s4 - m2 * s2 - beta * s3;
+    if srr <= 1e-18 * s2 * s2 {
         return line_fits.then(|| line(0.0));
-    };
-    let coef = inv * xtw;
-    let curve = |t: f64| coef[0] + coef[1] * t + coef[2] * t * t;
-    let x0 = Vector3::new(1.0, tq, tq * tq);
-    let quad_pred = curve(tq);
-    let se_c = p.noise_mm * atx * inv[(2, 2)].max(0.0).sqrt();
-    if line_fits {
-        // the line unless the curvature is significant (t statistic of the t^2 coefficient):
-        // a line extrapolates a flat side with half the standard error of a parabola, but a
-        // curved one (a cylinder's flank) with a bias
-        if !(coef[2].abs() > CURVATURE_T * se_c) {
-            return Some(line((quad_pred.abs()) / atx));
-        }
+    }
+    let curv = sw2 / srr;
+    let se_c = p.noise_mm * atx / srr.sqrt();
+    let g = tq * tq - m2 - beta * tq;
+    let quad_pred = curv * g;
+    if line_fits && !(curv.abs() > CURVATURE_T * se_c) {
+        // no significant curvature: the line, which extrapolates a flat side with half the
+        // standard error of a parabola; the parabola's offset bounds its curvature bias
+        return Some(line(quad_pred.abs() / atx));
     }
     // a real surface bends no tighter than 1 / min_radius (2 c is the parabola's curvature):
     // a parabola bent through a step and the points beyond it is not one surface
-    if p.min_radius_mm > 0.0 && (2.0 * coef[2]).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
+    if p.min_radius_mm > 0.0 && (2.0 * curv).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
         return line_fits.then(|| line(0.0));
     }
-    for q in points {
-        let (t, w) = local(*q);
-        if (w - curve(t)).abs() > tol {
+    for &(t, w) in &tw[..n] {
+        if (w - curv * (t * t - m2 - beta * t)).abs() > tol {
             return line_fits.then(|| line(0.0));
         }
     }
-    let h = (x0.transpose() * inv * x0)[0].max(0.0);
+    let h = h_line + g * g / srr;
     Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n, nearest: true })
 }
 
