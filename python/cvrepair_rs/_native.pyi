@@ -98,19 +98,23 @@ def spike_filter(
     x: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     z: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     noise_mm: float,
-    k_sigma: float = 4.0,
-    floor_mm: float = 0.05,
-    window: int = 4,
-    max_index_span: int = 12,
+    k_sigma: float = 4.5,
+    floor_mm: float = 0.02,
+    window: int = 10,
+    max_index_span: int = 16,
+    k_mixed: float = 2.5,
+    min_radius_mm: float = 10.0,
 ) -> npt.NDArray[np.bool_]:
     """Keep mask (M, P) of the spike / mixed-pixel filter along each profile (laser frame, mm).
 
-    A point is kept when the support set of its valid neighbours on at least one side (up to
-    `window` points within `max_index_span` columns, grown outward from the nearest while it
-    stays one surface) predicts its depth within k_sigma standard errors of noise_mm (sigma of
-    the depth noise, include quantization; extrapolation error and curvature bias included) or
-    within floor_mm. NaN points are never kept; points with < 2 neighbours on both sides, and
-    hole bottoms seen by 1-2 pixels, are removed.
+    Each point is predicted from its valid neighbours (up to `window` per side within
+    `max_index_span` columns) by lines or parabolas with standard errors from noise_mm (sigma
+    of the depth noise, include quantization). Inside a smooth surface a two-sided fit decides
+    (k_sigma); near steps a point between two disagreeing sides and far from both (k_mixed) is
+    a mixed pixel, any other point needs one side's support (k_sigma plus the curvature bias of
+    a surface of radius >= min_radius_mm); floor_mm is always accepted. NaN points are never
+    kept; points with < 2 neighbours on both sides, and hole floors seen by 1-2 pixels, are
+    removed.
     """
 
 def statistical_outliers(

@@ -432,13 +432,14 @@ fn transform_points<'py>(
 
 /// Keep mask of the spike / mixed-pixel filter along each profile (laser frame, mm).
 ///
-/// `x`, `z`: (M, P) float32/float64, NaN = invalid (never kept). A point is kept when the support
-/// set of its valid neighbours on at least one side (up to `window` points within
-/// `max_index_span` columns, grown outward from the nearest while it stays one surface) predicts
-/// it within `k_sigma` standard errors of the depth noise `noise_mm` (sigma, include
-/// quantization; extrapolation error and curvature bias included) or within `floor_mm` in
-/// depth. See the `cvrepair::filters` docs for the math. Returns keep (M, P) bool. Parallel, GIL
-/// released.
+/// `x`, `z`: (M, P) float32/float64, NaN = invalid (never kept). Each point is predicted from its
+/// valid neighbours (up to `window` per side within `max_index_span` columns) by lines or
+/// parabolas in their principal frame, with standard errors from the depth noise `noise_mm`
+/// (sigma, include quantization). Inside a smooth surface a two-sided fit decides (`k_sigma`);
+/// near steps a point between two disagreeing sides, far from both (`k_mixed`), is a mixed
+/// pixel, and any other point needs one side's support (`k_sigma`, plus the curvature bias of
+/// a surface of radius >= `min_radius_mm`); `floor_mm` is always accepted. See the
+/// `cvrepair::filters` docs for the math. Returns keep (M, P) bool. Parallel, GIL released.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
 #[pyo3(signature = (x, z, noise_mm, k_sigma = 4.5, floor_mm = 0.02, window = 10, max_index_span = 16, k_mixed = 2.5, min_radius_mm = 10.0))]

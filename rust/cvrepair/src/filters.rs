@@ -3,44 +3,56 @@
 //!
 //! ## Spikes and mixed pixels along a profile ([`spike_mask`])
 //! A line scanner returns spikes at sharp edges and steps: isolated points far from the surface,
-//! and *mixed pixels* at a depth step, whose depth lies between the two surfaces. Neither has
-//! support from its neighbours on **either** side, while every true surface point, including the
-//! last point before a step or an edge, lies on the local line of the points on at least one side.
+//! and *mixed pixels* at a depth step, whose depth lies between the two surfaces. The physics
+//! gives three signatures: an isolated spike disagrees with **both** sides, which agree with
+//! each other; a mixed pixel lies **between** its left and right sides, which disagree with each
+//! other by a step; a true point, including the last one before a step or a silhouette, lies on
+//! the smooth continuation of at least one side.
 //!
-//! For profile point `q = (x_j, z_j)` (laser frame, mm), take the nearest `w` valid points on the
-//! left and the nearest `w` on the right (within `max_index_span` columns of `j`), each side
-//! ordered nearest first.
+//! For profile point `q = (x_j, z_j)` (laser frame, mm; the scanner's noise displaces points in
+//! depth `z`, with standard deviation `sigma = noise_mm`), take the nearest `w` valid points on
+//! the left and on the right (within `max_index_span` columns), nearest first.
 //!
-//! **Line test.** A set of neighbours is fitted with a total-least-squares line (the principal
-//! axis: centroid `m`, scatter eigenvalues `l_max >= l_min`, unit direction `t = (t_x, t_z)`,
-//! normal `n`). It supports a point `q` when the perpendicular residual `r = |n . (q - m)|`
-//! satisfies
-//! `r^2 <= max(s^2 (1 + 1/n_set + d^2 / l_max) + b^2, (floor_mm |t_x|)^2)`,
-//! with `d = t . (q - m)` and `s = k_sigma * noise_mm * |t_x|`. The scanner's noise (and its
-//! spikes) displace points in depth `z`; across a line of direction `t` a depth error `e` is a
-//! perpendicular error `e |n_z| = e |t_x|`, so every threshold is a depth threshold seen across
-//! the line (a steep line through a spike and its neighbour is held to the same depth tolerance as
-//! a flat one). `1 + 1/n + d^2/l_max` is the variance factor of a point extrapolated from a
-//! least-squares line plus the noise of `q` itself, so the test keeps its false-rejection rate as
-//! `q` moves away from the set. `b` is 0, except when the line fails on a set of 4 points or more
-//! that a parabola `u = a + b' s + c s^2` in the line's frame explains (every residual within
-//! `tau = max(k_sigma * noise_mm, floor_mm)`): then `b` is the parabola's prediction at `q`, the
-//! curvature bias of extrapolating a line (a cylinder near its silhouette); on a flat set it is
-//! only noise (~2.5 sigma for 4 points), so the test barely loosens there.
+//! **Fit of a set of points.** Total-least-squares line (principal frame: centroid, unit
+//! direction `t = (t_x, t_z)`, coordinates `(s, u)` along and across). A depth error `e` is a
+//! perpendicular error `e |t_x|`, so every tolerance is a depth tolerance seen across the line.
+//! The set is *one smooth surface* when every `|u_i| <= max(3 sigma, floor_mm) |t_x|` for the
+//! line, or (4 points or more) for the least-squares parabola `u = a0 + a1 s + c s^2` in that
+//! frame, whose curvature must satisfy `|2 c| <= 1 / min_radius_mm + 5 se(c)` (a parabola bent
+//! through a step is not a surface). The line is used unless `|c| > 2.5 se(c)` (significant
+//! curvature: a cylinder's flank). In the principal frame the line is `u = 0`, and with `r_i` the
+//! residual of `s_i^2` on `(1, s)`, `c = sum u_i s_i^2 / sum r_i^2`: closed form, no matrix
+//! inverse. The prediction at `q` gives a signed depth residual `rho` (positive toward the
+//! scanner) with standard error `sigma sqrt(1 + h)` (`h` = leverage of `q`: `1/n + s_q^2 /
+//! sum s^2` for the line, plus `g^2 / sum r^2` for the parabola), and a bias bound `b`: for a
+//! line of 4 points or more the parabola's offset `|c g|` at `q`; for 2-3 points the
+//! extrapolation bias of a curve of radius `min_radius_mm`, `|sum_i w_i (s_i - s_q)^2| / (2 R)`
+//! with the line's hat weights `w_i`.
 //!
-//! **Support set of a side.** When the whole side lies on one line (sum of squared residuals
-//! `l_min <= tau^2`) it is the set. Otherwise the set grows from the two nearest neighbours
-//! outward while the set so far supports the next neighbour: the far points of a small feature (a
-//! hole bottom seen by three pixels) or beyond an edge do not silence the near ones. If that set
-//! stopped early and does not support `q`, the nearest neighbour may be the bad one (a spike
-//! beside a true point): the set is grown once more without it, provided it does not support that
-//! neighbour either (otherwise the retry would only extrapolate the same surface from farther).
+//! **Two-sided fit.** When the nearest 4 (at most) on each side together are one smooth surface,
+//! that interpolating fit alone decides: keep `q` iff `|rho| <= max(k_sigma se, floor_mm) + b`.
+//! Inside a smooth surface this has no extrapolation and no curvature bias.
 //!
-//! A point is kept when the support set of at least one side supports it. A point with fewer than
-//! 2 valid neighbours on both sides cannot be verified and is removed (a lone return inside a
-//! dropout is almost always spurious). Known limits: a hole bottom or ledge seen by 1-2 pixels is
-//! removed (it cannot be told from a spike), as can the last points before the silhouette of a
-//! strongly curved surface (grazing incidence, where curvature is not resolved by 4 noisy points).
+//! **One-sided fits** (a step, an edge or an artefact nearby). Each side's support set is the
+//! whole side if it is one smooth surface; else the side without one point (each left out in
+//! turn, nearest first: a spike or mixed pixel among the neighbours); else the longest run of
+//! nearest neighbours that is one surface (a step or edge inside the window). Then
+//! - *mixed-pixel test*: `q` is removed when the two sides' residuals have opposite signs and
+//!   both exceed `max(k_mixed se, floor_mm)`, one side being a level of >= 4 points and the other
+//!   >= 2, both including their nearest neighbour. `k_mixed` (2.5) is lower than `k_sigma`
+//!   because a true point next to a step has to be this far from its **own** side too;
+//! - *isolated-spike test*: otherwise `q` is kept when one side supports it,
+//!   `|rho| <= max(k_sigma se, floor_mm) + b`;
+//! - *bridge*: when both sides are broken right after their nearest neighbour (support sets of
+//!   <= 3 points or without the nearest: the middle pixel of a hole floor seen by 3 pixels), `q`
+//!   is also kept when it lies on the chord of its two nearest neighbours within the same
+//!   threshold (standard error `sigma sqrt(1 + s^2 + (1 - s)^2)`, curvature bias
+//!   `d_1 d_2 / (2 R)`).
+//!
+//! A point with fewer than 2 valid neighbours on both sides cannot be verified and is removed (a
+//! lone return inside a dropout is almost always spurious). Known limits: a hole floor or ledge
+//! seen by 1-2 pixels is removed (it cannot be told from a spike); a mixed pixel next to a
+//! 2-pixel floor may be kept (the floor's 2-point line extrapolates with 2.5x the noise).
 
 //! ## Statistical outliers ([`statistical_outliers`])
 //! `d_i` = mean distance of point i to its `k` nearest other points; with `mu`, `sigma` the mean
