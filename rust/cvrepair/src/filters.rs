@@ -168,6 +168,11 @@ const CURVATURE_T: f64 = 2.5;
 const MIXED_LEVEL_N: usize = 4;
 const MIXED_SHORT_N: usize = 2;
 
+/// Residual bound of the two-sided fit: tighter than [`FIT_K`], because a tilted line through a
+/// step and its mixed pixel (a "ramp") must not pass for one surface; a smooth set that fails
+/// it is judged by the one-sided tests instead.
+const UNION_FIT_K: f64 = 2.5;
+
 /// Neighbours per side in the two-sided (interpolating) fit.
 const UNION_PER_SIDE: usize = 4;
 
@@ -190,6 +195,11 @@ struct SidePrediction {
 /// total-least-squares line, else (4 points or more) a parabola in the line's frame. `None`
 /// when neither explains every point within `max(FIT_K noise, floor)` in depth.
 fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+    fit_side_k(points, p, FIT_K)
+}
+
+/// [`fit_side`] with the residual bound `fit_k` noise standard deviations.
+fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<SidePrediction> {
     let n = points.len();
     if n < 2 {
         return None;
@@ -237,7 +247,7 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
     let atx = tx.abs().max(MIN_TX);
     let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
     // perpendicular tolerance for the set's own points: depth tolerance seen across the line
-    let tol = (FIT_K * p.noise_mm).max(p.floor_mm) * atx;
+    let tol = (fit_k * p.noise_mm).max(p.floor_mm) * atx;
     let line_fits = max_w <= tol;
     let h_line = 1.0 / nf + tq * tq / s2;
     let line = |bias: f64| SidePrediction {
@@ -419,7 +429,7 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             let mut both = [(0.0, 0.0); 2 * UNION_PER_SIDE];
             both[..ul].copy_from_slice(&left[..ul]);
             both[ul..ul + ur].copy_from_slice(&right[..ur]);
-            if let Some(f) = fit_side(&both[..ul + ur], p) {
+            if let Some(f) = fit_side_k(&both[..ul + ur], p, UNION_FIT_K) {
                 keep[j] = supported_by(&f, p);
                 continue;
             }
@@ -719,6 +729,57 @@ mod tests {
         let zs: Vec<f64> = (0..20).map(|_| 0.0).chain((0..20).map(|j| 1.0 + j as f64)).collect();
         let keep = spike_mask(&xs, &zs, 1, xs.len(), &params).unwrap();
         assert!(keep.iter().all(|&k| k));
+    }
+
+    /// Coarse, noisy profiles (1 mm pitch, sigma 0.08 mm, the paper scanner): 1.5 mm steps
+    /// with a mixed pixel 0.45-0.75 mm from the nearer level at every step, and the flank of a
+    /// 25 mm circle down to 80 degrees of slope. Mixed pixels go, no true point goes.
+    #[test]
+    fn coarse_noisy_steps_and_a_steep_circle() {
+        let (m, p) = (200usize, 60usize);
+        let e = normals(m * p, 11);
+        let u = normals(m, 12);
+        let mut x = vec![0.0f64; m * p];
+        let mut z = vec![0.0f64; m * p];
+        let mut mixed = vec![false; m * p];
+        for i in 0..m {
+            for j in 0..p {
+                let xv = j as f64;
+                let level = if (20..40).contains(&j) { 1.5 } else { 0.0 };
+                x[i * p + j] = xv;
+                z[i * p + j] = level + 0.01 * xv + 0.08 * e[i * p + j];
+            }
+            // one mixed pixel per step, 0.3 to 0.5 of the 1.5 mm step (0.45-0.75 mm off)
+            let frac = 0.3 + 0.2 * (0.5 + 0.5 * u[i].tanh());
+            for &(j, from_low) in &[(20usize, true), (40usize, false)] {
+                let k = i * p + j;
+                let lo = 0.01 * j as f64;
+                z[k] = if from_low { lo + frac * 1.5 } else { lo + 1.5 - frac * 1.5 } + 0.08 * e[k];
+                mixed[k] = true;
+            }
+        }
+        let params = SpikeParams { noise_mm: 0.1, ..SpikeParams::default() };
+        let keep = spike_mask(&x, &z, m, p, &params).unwrap();
+        let found = (0..m * p).filter(|&k| mixed[k] && !keep[k]).count();
+        let lost = (0..m * p).filter(|&k| !mixed[k] && !keep[k]).count();
+        assert!(found as f64 >= 0.95 * (2 * m) as f64, "mixed pixels removed: {found} of {}", 2 * m);
+        // 0.2 %: profile ends (one side only) and noise tails beside the steps
+        assert!(lost <= m * p / 500, "true points removed: {lost}");
+        // the true edge points (last point of each level at the steps) survive
+        let edges: Vec<usize> = (0..m).flat_map(|i| [i * p + 19, i * p + 21, i * p + 39, i * p + 41]).collect();
+        let edges_kept = edges.iter().filter(|&&k| keep[k]).count();
+        assert!(edges_kept as f64 >= 0.99 * edges.len() as f64, "edges kept {edges_kept} of {}", edges.len());
+
+        // circle of radius 25 seen from above, 1 mm pitch, down to 80 degrees of slope
+        let r = 25.0f64;
+        let xs: Vec<f64> = (0..50).map(|j| -24.6 + j as f64).filter(|v| v.abs() <= 24.62).collect();
+        let n = xs.len();
+        let e = normals(n * 100, 13);
+        let xx: Vec<f64> = (0..100).flat_map(|_| xs.iter().copied()).collect();
+        let zz: Vec<f64> = (0..100 * n).map(|k| (r * r - xx[k] * xx[k]).sqrt() + 0.08 * e[k]).collect();
+        let keep = spike_mask(&xx, &zz, 100, n, &params).unwrap();
+        let lost = keep.iter().filter(|&&k| !k).count();
+        assert!(lost <= 2, "circle points removed: {lost} of {}", 100 * n);
     }
 
     #[test]
