@@ -163,6 +163,11 @@ const MIN_TX: f64 = 0.05;
 /// many standard errors.
 const CURVATURE_T: f64 = 2.5;
 
+/// The parabola's offset beyond this many of its standard errors counts as curvature bias in
+/// the mixed-pixel test (an inflection, e.g. the rim of the clay lump, where two lines miss in
+/// opposite directions).
+const MIXED_BIAS_T: f64 = 1.5;
+
 /// Sizes of the support sets the mixed-pixel test needs: one side a level of at least
 /// `MIXED_LEVEL_N` points, the other at least `MIXED_SHORT_N` (a hole floor seen by 2 pixels).
 const MIXED_LEVEL_N: usize = 4;
@@ -189,6 +194,10 @@ struct SidePrediction {
     n: usize,
     /// Whether the support set holds the side's nearest neighbour.
     nearest: bool,
+    /// The part of `bias` the noise cannot explain (a line on a gently curved side, whose
+    /// curvature is below significance): widens the mixed-pixel test, which `bias` itself would
+    /// blunt on every flat level.
+    mixed_bias: f64,
 }
 
 /// Fit a side's points (relative to the tested point at the origin) with one smooth curve: a
@@ -256,6 +265,7 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
         bias,
         n,
         nearest: true,
+        mixed_bias: 0.0,
     };
     if n < 4 {
         if !line_fits {
@@ -290,7 +300,9 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
     if line_fits && !(curv.abs() > CURVATURE_T * se_c) {
         // no significant curvature: the line, which extrapolates a flat side with half the
         // standard error of a parabola; the parabola's offset bounds its curvature bias
-        return Some(line(quad_pred.abs() / atx));
+        let se_pred = p.noise_mm * atx * g.abs() / srr.sqrt();
+        let excess = (quad_pred.abs() - MIXED_BIAS_T * se_pred).max(0.0) / atx;
+        return Some(SidePrediction { mixed_bias: excess, ..line(quad_pred.abs() / atx) });
     }
     // a real surface bends no tighter than 1 / min_radius (2 c is the parabola's curvature):
     // a parabola bent through a step and the points beyond it is not one surface
@@ -303,7 +315,14 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
         }
     }
     let h = h_line + g * g / srr;
-    Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n, nearest: true })
+    Some(SidePrediction {
+        residual: depth_sign * (wq - quad_pred) / atx,
+        se: (1.0 + h).sqrt(),
+        bias: 0.0,
+        n,
+        nearest: true,
+        mixed_bias: 0.0,
+    })
 }
 
 /// The support set of a side (neighbours nearest first, relative to the tested point) and its
@@ -346,7 +365,7 @@ fn supported_by(f: &SidePrediction, p: &SpikeParams) -> bool {
 
 /// Mixed-pixel test, one side: is the point clearly off this side's surface?
 fn far_from(f: &SidePrediction, p: &SpikeParams) -> bool {
-    f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm)
+    f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm) + f.mixed_bias
 }
 
 /// Verdict on one point from its two sides' predictions (module docs).
