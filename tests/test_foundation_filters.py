@@ -77,8 +77,8 @@ def test_calibration_cross_section_and_clay_lump_paper(simulated) -> None:
 
 def test_marker_holes_paper(simulated) -> None:
     """5 mm holes seen at 1 mm pitch: hole floors of 2-4 pixels next to mixed pixels at the
-    rims. Measured (docs/geometry-core.md, seeds 0-2): recall 0.971-0.986, precision
-    0.947-0.958, rim edges kept 0.988-0.995 -- precision and edges just short of the targets on
+    rims. Measured (docs/geometry-core.md, seeds 0-2): recall 0.957-0.986, precision
+    0.947-0.957, rim edges kept 0.988-0.995 -- precision and edges just short of the targets on
     some seeds; asserted at the measured level so a regression fails."""
     for seed in (0, 1):
         s = score(read_scan(simulated("markers", preset="paper", seed=seed) / "markers.h5", load_truth=True))
