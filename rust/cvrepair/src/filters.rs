@@ -38,9 +38,11 @@
 //! turn, nearest first: a spike or mixed pixel among the neighbours); else the longest run of
 //! nearest neighbours that is one surface (a step or edge inside the window). Then
 //! - *mixed-pixel test*: `q` is removed when the two sides' residuals have opposite signs and
-//!   both exceed `max(k_mixed se, floor_mm)`, one side being a level of >= 4 points and the other
-//!   >= 2, both including their nearest neighbour. `k_mixed` (2.5) is lower than `k_sigma`
-//!   because a true point next to a step has to be this far from its **own** side too;
+//!   both exceed `max(k_mixed se, floor_mm)` (plus, for a line on a side whose curvature is below
+//!   significance, the part of the parabola's offset beyond 1.5 of its standard errors: an
+//!   inflection), one side being a level of at least 4 points and the other of at least 2, both
+//!   including their nearest neighbour. `k_mixed` (2.5) is lower than `k_sigma` because a true
+//!   point next to a step has to be this far from its **own** side too;
 //! - *isolated-spike test*: otherwise `q` is kept when one side supports it,
 //!   `|rho| <= max(k_sigma se, floor_mm) + b`;
 //! - *bridge*: when both sides are broken right after their nearest neighbour (support sets of
@@ -297,7 +299,8 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
     let se_c = p.noise_mm * atx / srr.sqrt();
     let g = tq * tq - m2 - beta * tq;
     let quad_pred = curv * g;
-    if line_fits && !(curv.abs() > CURVATURE_T * se_c) {
+    let significant = curv.abs() > CURVATURE_T * se_c;
+    if line_fits && !significant {
         // no significant curvature: the line, which extrapolates a flat side with half the
         // standard error of a parabola; the parabola's offset bounds its curvature bias
         let se_pred = p.noise_mm * atx * g.abs() / srr.sqrt();
