@@ -3,44 +3,58 @@
 //!
 //! ## Spikes and mixed pixels along a profile ([`spike_mask`])
 //! A line scanner returns spikes at sharp edges and steps: isolated points far from the surface,
-//! and *mixed pixels* at a depth step, whose depth lies between the two surfaces. Neither has
-//! support from its neighbours on **either** side, while every true surface point, including the
-//! last point before a step or an edge, lies on the local line of the points on at least one side.
+//! and *mixed pixels* at a depth step, whose depth lies between the two surfaces. The physics
+//! gives three signatures: an isolated spike disagrees with **both** sides, which agree with
+//! each other; a mixed pixel lies **between** its left and right sides, which disagree with each
+//! other by a step; a true point, including the last one before a step or a silhouette, lies on
+//! the smooth continuation of at least one side.
 //!
-//! For profile point `q = (x_j, z_j)` (laser frame, mm), take the nearest `w` valid points on the
-//! left and the nearest `w` on the right (within `max_index_span` columns of `j`), each side
-//! ordered nearest first.
+//! For profile point `q = (x_j, z_j)` (laser frame, mm; the scanner's noise displaces points in
+//! depth `z`, with standard deviation `sigma = noise_mm`), take the nearest `w` valid points on
+//! the left and on the right (within `max_index_span` columns), nearest first.
 //!
-//! **Line test.** A set of neighbours is fitted with a total-least-squares line (the principal
-//! axis: centroid `m`, scatter eigenvalues `l_max >= l_min`, unit direction `t = (t_x, t_z)`,
-//! normal `n`). It supports a point `q` when the perpendicular residual `r = |n . (q - m)|`
-//! satisfies
-//! `r^2 <= max(s^2 (1 + 1/n_set + d^2 / l_max) + b^2, (floor_mm |t_x|)^2)`,
-//! with `d = t . (q - m)` and `s = k_sigma * noise_mm * |t_x|`. The scanner's noise (and its
-//! spikes) displace points in depth `z`; across a line of direction `t` a depth error `e` is a
-//! perpendicular error `e |n_z| = e |t_x|`, so every threshold is a depth threshold seen across
-//! the line (a steep line through a spike and its neighbour is held to the same depth tolerance as
-//! a flat one). `1 + 1/n + d^2/l_max` is the variance factor of a point extrapolated from a
-//! least-squares line plus the noise of `q` itself, so the test keeps its false-rejection rate as
-//! `q` moves away from the set. `b` is 0, except when the line fails on a set of 4 points or more
-//! that a parabola `u = a + b' s + c s^2` in the line's frame explains (every residual within
-//! `tau = max(k_sigma * noise_mm, floor_mm)`): then `b` is the parabola's prediction at `q`, the
-//! curvature bias of extrapolating a line (a cylinder near its silhouette); on a flat set it is
-//! only noise (~2.5 sigma for 4 points), so the test barely loosens there.
+//! **Fit of a set of points.** Total-least-squares line (principal frame: centroid, unit
+//! direction `t = (t_x, t_z)`, coordinates `(s, u)` along and across). A depth error `e` is a
+//! perpendicular error `e |t_x|`, so every tolerance is a depth tolerance seen across the line.
+//! The set is *one smooth surface* when every `|u_i| <= max(3 sigma, floor_mm) |t_x|` for the
+//! line, or (4 points or more) for the least-squares parabola `u = a0 + a1 s + c s^2` in that
+//! frame, whose curvature must satisfy `|2 c| <= 1 / min_radius_mm + 5 se(c)` (a parabola bent
+//! through a step is not a surface). The line is used unless `|c| > 2.5 se(c)` (significant
+//! curvature: a cylinder's flank). In the principal frame the line is `u = 0`, and with `r_i` the
+//! residual of `s_i^2` on `(1, s)`, `c = sum u_i s_i^2 / sum r_i^2`: closed form, no matrix
+//! inverse. The prediction at `q` gives a signed depth residual `rho` (positive toward the
+//! scanner) with standard error `sigma sqrt(1 + h)` (`h` = leverage of `q`: `1/n + s_q^2 /
+//! sum s^2` for the line, plus `g^2 / sum r^2` for the parabola), and a bias bound `b`: for a
+//! line of 4 points or more the parabola's offset `|c g|` at `q`; for 2-3 points the
+//! extrapolation bias of a curve of radius `min_radius_mm`, `|sum_i w_i (s_i - s_q)^2| / (2 R)`
+//! with the line's hat weights `w_i`.
 //!
-//! **Support set of a side.** When the whole side lies on one line (sum of squared residuals
-//! `l_min <= tau^2`) it is the set. Otherwise the set grows from the two nearest neighbours
-//! outward while the set so far supports the next neighbour: the far points of a small feature (a
-//! hole bottom seen by three pixels) or beyond an edge do not silence the near ones. If that set
-//! stopped early and does not support `q`, the nearest neighbour may be the bad one (a spike
-//! beside a true point): the set is grown once more without it, provided it does not support that
-//! neighbour either (otherwise the retry would only extrapolate the same surface from farther).
+//! **Two-sided fit.** When the nearest 4 (at most) on each side together are one smooth surface,
+//! that interpolating fit alone decides: keep `q` iff `|rho| <= max(k_sigma se, floor_mm) + b`.
+//! Inside a smooth surface this has no extrapolation and no curvature bias.
 //!
-//! A point is kept when the support set of at least one side supports it. A point with fewer than
-//! 2 valid neighbours on both sides cannot be verified and is removed (a lone return inside a
-//! dropout is almost always spurious). Known limits: a hole bottom or ledge seen by 1-2 pixels is
-//! removed (it cannot be told from a spike), as can the last points before the silhouette of a
-//! strongly curved surface (grazing incidence, where curvature is not resolved by 4 noisy points).
+//! **One-sided fits** (a step, an edge or an artefact nearby). Each side's support set is the
+//! whole side if it is one smooth surface; else the side without one point (each left out in
+//! turn, nearest first: a spike or mixed pixel among the neighbours); else the longest run of
+//! nearest neighbours that is one surface (a step or edge inside the window). Then
+//! - *mixed-pixel test*: `q` is removed when the two sides' residuals have opposite signs and
+//!   both exceed `max(k_mixed se, floor_mm)` (plus, for a line on a side whose curvature is below
+//!   significance, the part of the parabola's offset beyond 1.5 of its standard errors: an
+//!   inflection), one side being a level of at least 4 points and the other of at least 2, both
+//!   including their nearest neighbour. `k_mixed` (2.5) is lower than `k_sigma` because a true
+//!   point next to a step has to be this far from its **own** side too;
+//! - *isolated-spike test*: otherwise `q` is kept when one side supports it,
+//!   `|rho| <= max(k_sigma se, floor_mm) + b`;
+//! - *bridge*: when both sides are broken right after their nearest neighbour (support sets of
+//!   <= 3 points or without the nearest: the middle pixel of a hole floor seen by 3 pixels), `q`
+//!   is also kept when it lies on the chord of its two nearest neighbours within the same
+//!   threshold (standard error `sigma sqrt(1 + s^2 + (1 - s)^2)`, curvature bias
+//!   `d_1 d_2 / (2 R)`).
+//!
+//! A point with fewer than 2 valid neighbours on both sides cannot be verified and is removed (a
+//! lone return inside a dropout is almost always spurious). Known limits: a hole floor or ledge
+//! seen by 1-2 pixels is removed (it cannot be told from a spike); a mixed pixel next to a
+//! 2-pixel floor may be kept (the floor's 2-point line extrapolates with 2.5x the noise).
 
 //! ## Statistical outliers ([`statistical_outliers`])
 //! `d_i` = mean distance of point i to its `k` nearest other points; with `mu`, `sigma` the mean
@@ -93,13 +107,13 @@ pub struct SpikeParams {
 impl Default for SpikeParams {
     fn default() -> Self {
         SpikeParams {
-            window: 6,
+            window: 10,
             noise_mm: 0.05,
             k_sigma: 4.5,
             k_mixed: 2.5,
             floor_mm: 0.02,
             min_radius_mm: 10.0,
-            max_index_span: 12,
+            max_index_span: 16,
         }
     }
 }
@@ -151,6 +165,21 @@ const MIN_TX: f64 = 0.05;
 /// many standard errors.
 const CURVATURE_T: f64 = 2.5;
 
+/// The parabola's offset beyond this many of its standard errors counts as curvature bias in
+/// the mixed-pixel test (an inflection, e.g. the rim of the clay lump, where two lines miss in
+/// opposite directions).
+const MIXED_BIAS_T: f64 = 1.5;
+
+/// Sizes of the support sets the mixed-pixel test needs: one side a level of at least
+/// `MIXED_LEVEL_N` points, the other at least `MIXED_SHORT_N` (a hole floor seen by 2 pixels).
+const MIXED_LEVEL_N: usize = 4;
+const MIXED_SHORT_N: usize = 2;
+
+/// Residual bound of the two-sided fit: tighter than [`FIT_K`], because a tilted line through a
+/// step and its mixed pixel (a "ramp") must not pass for one surface; a smooth set that fails
+/// it is judged by the one-sided tests instead.
+const UNION_FIT_K: f64 = 2.5;
+
 /// Neighbours per side in the two-sided (interpolating) fit.
 const UNION_PER_SIDE: usize = 4;
 
@@ -165,12 +194,23 @@ struct SidePrediction {
     bias: f64,
     /// Points in the support set.
     n: usize,
+    /// Whether the support set holds the side's nearest neighbour.
+    nearest: bool,
+    /// The part of `bias` the noise cannot explain (a line on a gently curved side, whose
+    /// curvature is below significance): widens the mixed-pixel test, which `bias` itself would
+    /// blunt on every flat level.
+    mixed_bias: f64,
 }
 
 /// Fit a side's points (relative to the tested point at the origin) with one smooth curve: a
 /// total-least-squares line, else (4 points or more) a parabola in the line's frame. `None`
 /// when neither explains every point within `max(FIT_K noise, floor)` in depth.
 fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+    fit_side_k(points, p, FIT_K)
+}
+
+/// [`fit_side`] with the residual bound `fit_k` noise standard deviations.
+fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<SidePrediction> {
     let n = points.len();
     if n < 2 {
         return None;
@@ -199,24 +239,35 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
     let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
     let norm = (u * u + v * v).sqrt();
     let (tx, tz) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
-    // frame: t along the line, w across (normal (-tz, tx), its z component is tx)
-    let local = |q: (f64, f64)| {
+    // principal frame: t along the line, w across (normal (-tz, tx), whose z component is tx);
+    // centred, so sum t = sum w = sum t w = 0 and the least-squares line is w = 0
+    let mut tw = [(0.0, 0.0); 2 * MAX_WINDOW];
+    let (mut s3, mut s4, mut sw2, mut max_w) = (0.0, 0.0, 0.0, 0.0f64);
+    for (k, q) in points.iter().enumerate() {
         let (dx, dz) = (q.0 - mx, q.1 - mz);
-        (tx * dx + tz * dz, -tz * dx + tx * dz)
-    };
+        let (t, w) = (tx * dx + tz * dz, -tz * dx + tx * dz);
+        tw[k] = (t, w);
+        let t2 = t * t;
+        s3 += t2 * t;
+        s4 += t2 * t2;
+        sw2 += w * t2;
+        max_w = max_w.max(w.abs());
+    }
+    let s2 = l_max;
+    let (tq, wq) = (-(tx * mx + tz * mz), tz * mx - tx * mz);
     let atx = tx.abs().max(MIN_TX);
     let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
     // perpendicular tolerance for the set's own points: depth tolerance seen across the line
-    let tol = (FIT_K * p.noise_mm).max(p.floor_mm) * atx;
-    let (tq, wq) = local((0.0, 0.0));
-    let mut max_w: f64 = 0.0;
-    for q in points {
-        max_w = max_w.max(local(*q).1.abs());
-    }
+    let tol = (fit_k * p.noise_mm).max(p.floor_mm) * atx;
     let line_fits = max_w <= tol;
-    let line = |bias: f64| {
-        let h = 1.0 / nf + tq * tq / l_max;
-        SidePrediction { residual: depth_sign * wq / atx, se: (1.0 + h).sqrt(), bias, n }
+    let h_line = 1.0 / nf + tq * tq / s2;
+    let line = |bias: f64| SidePrediction {
+        residual: depth_sign * wq / atx,
+        se: (1.0 + h_line).sqrt(),
+        bias,
+        n,
+        nearest: true,
+        mixed_bias: 0.0,
     };
     if n < 4 {
         if !line_fits {
@@ -227,52 +278,54 @@ fn fit_side(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
         // hat weights of the prediction
         let mut bias = 0.0;
         if p.min_radius_mm > 0.0 {
-            let mut s = 0.0;
-            for q in points {
-                let ti = local(*q).0;
-                s += (1.0 / nf + tq * ti / l_max) * (ti - tq) * (ti - tq);
+            let mut sum = 0.0;
+            for &(ti, _) in &tw[..n] {
+                sum += (1.0 / nf + tq * ti / s2) * (ti - tq) * (ti - tq);
             }
-            bias = s.abs() / (2.0 * p.min_radius_mm) / atx;
+            bias = sum.abs() / (2.0 * p.min_radius_mm) / atx;
         }
         return Some(line(bias));
     }
-    let mut xtx = Matrix3::zeros();
-    let mut xtw = Vector3::zeros();
-    for q in points {
-        let (t, w) = local(*q);
-        let row = Vector3::new(1.0, t, t * t);
-        xtx += row * row.transpose();
-        xtw += row * w;
-    }
-    let Some(inv) = xtx.try_inverse() else {
+    // the parabola w = a0 + a1 t + c t^2 by the residual r = t^2 - m2 - beta t of t^2 on (1, t):
+    // c = sum w r / sum r^2 = sum w t^2 / sum r^2 (w is orthogonal to 1 and t), its prediction
+    // at t_q is c g with g = t_q^2 - m2 - beta t_q, and its leverage h_line + g^2 / sum r^2
+    let m2 = s2 / nf;
+    let beta = s3 / s2;
+    let srr = s4 - m2 * s2 - beta * s3;
+    if srr <= 1e-18 * s2 * s2 {
         return line_fits.then(|| line(0.0));
-    };
-    let coef = inv * xtw;
-    let curve = |t: f64| coef[0] + coef[1] * t + coef[2] * t * t;
-    let x0 = Vector3::new(1.0, tq, tq * tq);
-    let quad_pred = curve(tq);
-    let se_c = p.noise_mm * atx * inv[(2, 2)].max(0.0).sqrt();
-    if line_fits {
-        // the line unless the curvature is significant (t statistic of the t^2 coefficient):
-        // a line extrapolates a flat side with half the standard error of a parabola, but a
-        // curved one (a cylinder's flank) with a bias
-        if !(coef[2].abs() > CURVATURE_T * se_c) {
-            return Some(line((quad_pred.abs()) / atx));
-        }
+    }
+    let curv = sw2 / srr;
+    let se_c = p.noise_mm * atx / srr.sqrt();
+    let g = tq * tq - m2 - beta * tq;
+    let quad_pred = curv * g;
+    let significant = curv.abs() > CURVATURE_T * se_c;
+    if line_fits && !significant {
+        // no significant curvature: the line, which extrapolates a flat side with half the
+        // standard error of a parabola; the parabola's offset bounds its curvature bias
+        let se_pred = p.noise_mm * atx * g.abs() / srr.sqrt();
+        let excess = (quad_pred.abs() - MIXED_BIAS_T * se_pred).max(0.0) / atx;
+        return Some(SidePrediction { mixed_bias: excess, ..line(quad_pred.abs() / atx) });
     }
     // a real surface bends no tighter than 1 / min_radius (2 c is the parabola's curvature):
     // a parabola bent through a step and the points beyond it is not one surface
-    if p.min_radius_mm > 0.0 && (2.0 * coef[2]).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
+    if p.min_radius_mm > 0.0 && (2.0 * curv).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
         return line_fits.then(|| line(0.0));
     }
-    for q in points {
-        let (t, w) = local(*q);
-        if (w - curve(t)).abs() > tol {
+    for &(t, w) in &tw[..n] {
+        if (w - curv * (t * t - m2 - beta * t)).abs() > tol {
             return line_fits.then(|| line(0.0));
         }
     }
-    let h = (x0.transpose() * inv * x0)[0].max(0.0);
-    Some(SidePrediction { residual: depth_sign * (wq - quad_pred) / atx, se: (1.0 + h).sqrt(), bias: 0.0, n })
+    let h = h_line + g * g / srr;
+    Some(SidePrediction {
+        residual: depth_sign * (wq - quad_pred) / atx,
+        se: (1.0 + h).sqrt(),
+        bias: 0.0,
+        n,
+        nearest: true,
+        mixed_bias: 0.0,
+    })
 }
 
 /// The support set of a side (neighbours nearest first, relative to the tested point) and its
@@ -300,7 +353,7 @@ fn side_prediction(side: &[(f64, f64)], p: &SpikeParams) -> Option<SidePredictio
                 }
             }
             if let Some(f) = fit_side(&buf[..m], p) {
-                return Some(f);
+                return Some(SidePrediction { nearest: skip != 0, ..f });
             }
         }
     }
@@ -315,7 +368,7 @@ fn supported_by(f: &SidePrediction, p: &SpikeParams) -> bool {
 
 /// Mixed-pixel test, one side: is the point clearly off this side's surface?
 fn far_from(f: &SidePrediction, p: &SpikeParams) -> bool {
-    f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm)
+    f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm) + f.mixed_bias
 }
 
 /// Verdict on one point from its two sides' predictions (module docs).
@@ -326,7 +379,11 @@ fn keep_point(left: Option<SidePrediction>, right: Option<SidePrediction>, p: &S
         (None, None) => false,
         (Some(f), None) | (None, Some(f)) => supports(&f),
         (Some(l), Some(r)) => {
-            let between = l.residual * r.residual < 0.0 && far(&l) && far(&r);
+            // a level is told by 4 points or more that include the nearest neighbour; a shorter
+            // set (a hole floor seen by 3 pixels, one of them mixed) may itself be tilted
+            let level = |f: &SidePrediction, n: usize| f.n >= n && f.nearest;
+            let levels = (level(&l, MIXED_LEVEL_N) && level(&r, MIXED_SHORT_N)) || (level(&l, MIXED_SHORT_N) && level(&r, MIXED_LEVEL_N));
+            let between = levels && l.residual * r.residual < 0.0 && far(&l) && far(&r);
             !between && (supports(&l) || supports(&r))
         }
     }
@@ -394,7 +451,7 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             let mut both = [(0.0, 0.0); 2 * UNION_PER_SIDE];
             both[..ul].copy_from_slice(&left[..ul]);
             both[ul..ul + ur].copy_from_slice(&right[..ur]);
-            if let Some(f) = fit_side(&both[..ul + ur], p) {
+            if let Some(f) = fit_side_k(&both[..ul + ur], p, UNION_FIT_K) {
                 keep[j] = supported_by(&f, p);
                 continue;
             }
@@ -409,7 +466,7 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             }
         }
         let fr = side_prediction(&right[..nr], p);
-        let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 2);
+        let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 3 || !f.nearest);
         keep[j] = keep_point(fl, fr, p)
             || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
     }
@@ -694,6 +751,57 @@ mod tests {
         let zs: Vec<f64> = (0..20).map(|_| 0.0).chain((0..20).map(|j| 1.0 + j as f64)).collect();
         let keep = spike_mask(&xs, &zs, 1, xs.len(), &params).unwrap();
         assert!(keep.iter().all(|&k| k));
+    }
+
+    /// Coarse, noisy profiles (1 mm pitch, sigma 0.08 mm, the paper scanner): 1.5 mm steps
+    /// with a mixed pixel 0.45-0.75 mm from the nearer level at every step, and the flank of a
+    /// 25 mm circle down to 80 degrees of slope. Mixed pixels go, no true point goes.
+    #[test]
+    fn coarse_noisy_steps_and_a_steep_circle() {
+        let (m, p) = (200usize, 60usize);
+        let e = normals(m * p, 11);
+        let u = normals(m, 12);
+        let mut x = vec![0.0f64; m * p];
+        let mut z = vec![0.0f64; m * p];
+        let mut mixed = vec![false; m * p];
+        for i in 0..m {
+            for j in 0..p {
+                let xv = j as f64;
+                let level = if (20..40).contains(&j) { 1.5 } else { 0.0 };
+                x[i * p + j] = xv;
+                z[i * p + j] = level + 0.01 * xv + 0.08 * e[i * p + j];
+            }
+            // one mixed pixel per step, 0.3 to 0.5 of the 1.5 mm step (0.45-0.75 mm off)
+            let frac = 0.3 + 0.2 * (0.5 + 0.5 * u[i].tanh());
+            for &(j, from_low) in &[(20usize, true), (40usize, false)] {
+                let k = i * p + j;
+                let lo = 0.01 * j as f64;
+                z[k] = if from_low { lo + frac * 1.5 } else { lo + 1.5 - frac * 1.5 } + 0.08 * e[k];
+                mixed[k] = true;
+            }
+        }
+        let params = SpikeParams { noise_mm: 0.1, ..SpikeParams::default() };
+        let keep = spike_mask(&x, &z, m, p, &params).unwrap();
+        let found = (0..m * p).filter(|&k| mixed[k] && !keep[k]).count();
+        let lost = (0..m * p).filter(|&k| !mixed[k] && !keep[k]).count();
+        assert!(found as f64 >= 0.95 * (2 * m) as f64, "mixed pixels removed: {found} of {}", 2 * m);
+        // 0.2 %: profile ends (one side only) and noise tails beside the steps
+        assert!(lost <= m * p / 500, "true points removed: {lost}");
+        // the true edge points (last point of each level at the steps) survive
+        let edges: Vec<usize> = (0..m).flat_map(|i| [i * p + 19, i * p + 21, i * p + 39, i * p + 41]).collect();
+        let edges_kept = edges.iter().filter(|&&k| keep[k]).count();
+        assert!(edges_kept as f64 >= 0.99 * edges.len() as f64, "edges kept {edges_kept} of {}", edges.len());
+
+        // circle of radius 25 seen from above, 1 mm pitch, down to 80 degrees of slope
+        let r = 25.0f64;
+        let xs: Vec<f64> = (0..50).map(|j| -24.6 + j as f64).filter(|v| v.abs() <= 24.62).collect();
+        let n = xs.len();
+        let e = normals(n * 100, 13);
+        let xx: Vec<f64> = (0..100).flat_map(|_| xs.iter().copied()).collect();
+        let zz: Vec<f64> = (0..100 * n).map(|k| (r * r - xx[k] * xx[k]).sqrt() + 0.08 * e[k]).collect();
+        let keep = spike_mask(&xx, &zz, 100, n, &params).unwrap();
+        let lost = keep.iter().filter(|&&k| !k).count();
+        assert!(lost <= 2, "circle points removed: {lost} of {}", 100 * n);
     }
 
     #[test]
