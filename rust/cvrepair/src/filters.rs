@@ -241,12 +241,15 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
     let (tx, tz) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
     // principal frame: t along the line, w across (normal (-tz, tx), whose z component is tx);
     // centred, so sum t = sum w = sum t w = 0 and the least-squares line is w = 0
-    let mut tw = [(0.0, 0.0); 2 * MAX_WINDOW];
-    let (mut s3, mut s4, mut sw2, mut max_w) = (0.0, 0.0, 0.0, 0.0f64);
-    for (k, q) in points.iter().enumerate() {
+    // (t, w) are recomputed by the same expressions where needed (bit-identical) instead of
+    // stored: a zeroed stack buffer per call cost more than the few multiplications
+    let frame = |q: &(f64, f64)| {
         let (dx, dz) = (q.0 - mx, q.1 - mz);
-        let (t, w) = (tx * dx + tz * dz, -tz * dx + tx * dz);
-        tw[k] = (t, w);
+        (tx * dx + tz * dz, -tz * dx + tx * dz)
+    };
+    let (mut s3, mut s4, mut sw2, mut max_w) = (0.0, 0.0, 0.0, 0.0f64);
+    for q in points {
+        let (t, w) = frame(q);
         let t2 = t * t;
         s3 += t2 * t;
         s4 += t2 * t2;
@@ -279,7 +282,7 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
         let mut bias = 0.0;
         if p.min_radius_mm > 0.0 {
             let mut sum = 0.0;
-            for &(ti, _) in &tw[..n] {
+            for (ti, _) in points.iter().map(frame) {
                 sum += (1.0 / nf + tq * ti / s2) * (ti - tq) * (ti - tq);
             }
             bias = sum.abs() / (2.0 * p.min_radius_mm) / atx;
@@ -312,7 +315,7 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
     if p.min_radius_mm > 0.0 && (2.0 * curv).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
         return line_fits.then(|| line(0.0));
     }
-    for &(t, w) in &tw[..n] {
+    for (t, w) in points.iter().map(frame) {
         if (w - curv * (t * t - m2 - beta * t)).abs() > tol {
             return line_fits.then(|| line(0.0));
         }
@@ -427,23 +430,35 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
     let mut right = [(0.0, 0.0); MAX_WINDOW];
     for v in 0..pts.len() {
         let (j, q) = (cols[v], pts[v]);
-        // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm
-        let mut nl = 0;
-        for u in (v.saturating_sub(p.window)..v).rev() {
-            if j - cols[u] > p.max_index_span {
-                break;
+        // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm. Only
+        // the nearest UNION_PER_SIDE per side are gathered first: the two-sided fit decides
+        // about 97 % of the points of a smooth scan, and the rest of the window is gathered
+        // only when it does not
+        let gather_left = |from: usize, upto: usize, left: &mut [(f64, f64)]| {
+            let mut nl = from;
+            for u in (v.saturating_sub(upto)..v - from).rev() {
+                if j - cols[u] > p.max_index_span {
+                    return (nl, true);
+                }
+                left[nl] = (pts[u].0 - q.0, pts[u].1 - q.1);
+                nl += 1;
             }
-            left[nl] = (pts[u].0 - q.0, pts[u].1 - q.1);
-            nl += 1;
-        }
-        let mut nr = 0;
-        for u in v + 1..(v + 1 + p.window).min(pts.len()) {
-            if cols[u] - j > p.max_index_span {
-                break;
+            (nl, false)
+        };
+        let gather_right = |from: usize, upto: usize, right: &mut [(f64, f64)]| {
+            let mut nr = from;
+            for u in v + 1 + from..(v + 1 + upto).min(pts.len()) {
+                if cols[u] - j > p.max_index_span {
+                    return (nr, true);
+                }
+                right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
+                nr += 1;
             }
-            right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
-            nr += 1;
-        }
+            (nr, false)
+        };
+        let first = p.window.min(UNION_PER_SIDE);
+        let (mut nl, left_cut) = gather_left(0, first, &mut left);
+        let (mut nr, right_cut) = gather_right(0, first, &mut right);
         // inside one smooth surface: interpolate from both sides at once (no extrapolation,
         // no curvature bias); that fit alone decides
         let (ul, ur) = (nl.min(UNION_PER_SIDE), nr.min(UNION_PER_SIDE));
@@ -455,6 +470,12 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
                 keep[j] = supported_by(&f, p);
                 continue;
             }
+        }
+        if !left_cut && nl == first {
+            nl = gather_left(first, p.window, &mut left).0;
+        }
+        if !right_cut && nr == first {
+            nr = gather_right(first, p.window, &mut right).0;
         }
         let fl = side_prediction(&left[..nl], p);
         // the usual case: the left side explains the point well inside the mixed-pixel band,
@@ -675,6 +696,229 @@ pub fn estimate_normals(points: &[[f64; 3]], k: usize, viewpoints: Viewpoints<'_
     Ok(results.into_iter().unzip())
 }
 
+/// The spike filter before its speed-up, kept verbatim as the reference the fast one must match
+/// bit for bit.
+#[cfg(test)]
+mod reference {
+    use super::*;
+
+    fn fit_side_k_fitk(points: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+        fit_side_k(points, p, FIT_K)
+    }
+
+    /// [`fit_side`] with the residual bound `fit_k` noise standard deviations.
+    pub(super) fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<SidePrediction> {
+        let n = points.len();
+        if n < 2 {
+            return None;
+        }
+        let nf = n as f64;
+        let (mut mx, mut mz) = (0.0, 0.0);
+        for q in points {
+            mx += q.0;
+            mz += q.1;
+        }
+        mx /= nf;
+        mz /= nf;
+        let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
+        for q in points {
+            let (dx, dz) = (q.0 - mx, q.1 - mz);
+            a += dx * dx;
+            b += dx * dz;
+            c += dz * dz;
+        }
+        let half = 0.5 * (a - c);
+        let root = (half * half + b * b).sqrt();
+        let l_max = 0.5 * (a + c) + root;
+        if l_max <= 1e-18 {
+            return None;
+        }
+        let (u, v) = if a >= c { (l_max - c, b) } else { (b, l_max - a) };
+        let norm = (u * u + v * v).sqrt();
+        let (tx, tz) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
+        // principal frame: t along the line, w across (normal (-tz, tx), whose z component is tx);
+        // centred, so sum t = sum w = sum t w = 0 and the least-squares line is w = 0
+        let mut tw = [(0.0, 0.0); 2 * MAX_WINDOW];
+        let (mut s3, mut s4, mut sw2, mut max_w) = (0.0, 0.0, 0.0, 0.0f64);
+        for (k, q) in points.iter().enumerate() {
+            let (dx, dz) = (q.0 - mx, q.1 - mz);
+            let (t, w) = (tx * dx + tz * dz, -tz * dx + tx * dz);
+            tw[k] = (t, w);
+            let t2 = t * t;
+            s3 += t2 * t;
+            s4 += t2 * t2;
+            sw2 += w * t2;
+            max_w = max_w.max(w.abs());
+        }
+        let s2 = l_max;
+        let (tq, wq) = (-(tx * mx + tz * mz), tz * mx - tx * mz);
+        let atx = tx.abs().max(MIN_TX);
+        let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
+        // perpendicular tolerance for the set's own points: depth tolerance seen across the line
+        let tol = (fit_k * p.noise_mm).max(p.floor_mm) * atx;
+        let line_fits = max_w <= tol;
+        let h_line = 1.0 / nf + tq * tq / s2;
+        let line = |bias: f64| SidePrediction {
+            residual: depth_sign * wq / atx,
+            se: (1.0 + h_line).sqrt(),
+            bias,
+            n,
+            nearest: true,
+            mixed_bias: 0.0,
+        };
+        if n < 4 {
+            if !line_fits {
+                return None;
+            }
+            // too few points to measure curvature: bound the bias of the line's prediction at q for
+            // a parabola w = t^2 / (2 R_min): sum_i weight_i (t_i - t_q)^2 / (2 R_min), with the
+            // hat weights of the prediction
+            let mut bias = 0.0;
+            if p.min_radius_mm > 0.0 {
+                let mut sum = 0.0;
+                for &(ti, _) in &tw[..n] {
+                    sum += (1.0 / nf + tq * ti / s2) * (ti - tq) * (ti - tq);
+                }
+                bias = sum.abs() / (2.0 * p.min_radius_mm) / atx;
+            }
+            return Some(line(bias));
+        }
+        // the parabola w = a0 + a1 t + c t^2 by the residual r = t^2 - m2 - beta t of t^2 on (1, t):
+        // c = sum w r / sum r^2 = sum w t^2 / sum r^2 (w is orthogonal to 1 and t), its prediction
+        // at t_q is c g with g = t_q^2 - m2 - beta t_q, and its leverage h_line + g^2 / sum r^2
+        let m2 = s2 / nf;
+        let beta = s3 / s2;
+        let srr = s4 - m2 * s2 - beta * s3;
+        if srr <= 1e-18 * s2 * s2 {
+            return line_fits.then(|| line(0.0));
+        }
+        let curv = sw2 / srr;
+        let se_c = p.noise_mm * atx / srr.sqrt();
+        let g = tq * tq - m2 - beta * tq;
+        let quad_pred = curv * g;
+        let significant = curv.abs() > CURVATURE_T * se_c;
+        if line_fits && !significant {
+            // no significant curvature: the line, which extrapolates a flat side with half the
+            // standard error of a parabola; the parabola's offset bounds its curvature bias
+            let se_pred = p.noise_mm * atx * g.abs() / srr.sqrt();
+            let excess = (quad_pred.abs() - MIXED_BIAS_T * se_pred).max(0.0) / atx;
+            return Some(SidePrediction { mixed_bias: excess, ..line(quad_pred.abs() / atx) });
+        }
+        // a real surface bends no tighter than 1 / min_radius (2 c is the parabola's curvature):
+        // a parabola bent through a step and the points beyond it is not one surface
+        if p.min_radius_mm > 0.0 && (2.0 * curv).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
+            return line_fits.then(|| line(0.0));
+        }
+        for &(t, w) in &tw[..n] {
+            if (w - curv * (t * t - m2 - beta * t)).abs() > tol {
+                return line_fits.then(|| line(0.0));
+            }
+        }
+        let h = h_line + g * g / srr;
+        Some(SidePrediction {
+            residual: depth_sign * (wq - quad_pred) / atx,
+            se: (1.0 + h).sqrt(),
+            bias: 0.0,
+            n,
+            nearest: true,
+            mixed_bias: 0.0,
+        })
+    }
+
+    /// The support set of a side (neighbours nearest first, relative to the tested point) and its
+    /// prediction: the whole side; else the side without its worst point (a spike or mixed pixel
+    /// among the neighbours); else the longest run of nearest neighbours that is one surface (a
+    /// step or an edge inside the window). `None` with fewer than 2 neighbours.
+    pub(super) fn side_prediction(side: &[(f64, f64)], p: &SpikeParams) -> Option<SidePrediction> {
+        let n = side.len();
+        if n < 2 {
+            return None;
+        }
+        if let Some(f) = fit_side_k_fitk(side, p) {
+            return Some(f);
+        }
+        if n >= 3 {
+            // one bad point among the neighbours (a spike, a mixed pixel): leave each out in turn,
+            // nearest first
+            let mut buf = [(0.0, 0.0); MAX_WINDOW];
+            for skip in 0..n {
+                let mut m = 0;
+                for (i, q) in side.iter().enumerate() {
+                    if i != skip {
+                        buf[m] = *q;
+                        m += 1;
+                    }
+                }
+                if let Some(f) = fit_side_k_fitk(&buf[..m], p) {
+                    return Some(SidePrediction { nearest: skip != 0, ..f });
+                }
+            }
+        }
+        (2..n).rev().find_map(|s| fit_side_k_fitk(&side[..s], p))
+    }
+
+    /// Keep mask of one profile (valid points in column order).
+    pub(super) fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, keep: &mut [bool]) {
+        let mut cols: Vec<usize> = Vec::with_capacity(x.len());
+        let mut pts: Vec<(f64, f64)> = Vec::with_capacity(x.len());
+        for (j, (&xv, &zv)) in x.iter().zip(z).enumerate() {
+            let (xv, zv): (f64, f64) = (xv.into(), zv.into());
+            if xv.is_finite() && zv.is_finite() {
+                cols.push(j);
+                pts.push((xv, zv));
+            }
+        }
+        let mut left = [(0.0, 0.0); MAX_WINDOW];
+        let mut right = [(0.0, 0.0); MAX_WINDOW];
+        for v in 0..pts.len() {
+            let (j, q) = (cols[v], pts[v]);
+            // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm
+            let mut nl = 0;
+            for u in (v.saturating_sub(p.window)..v).rev() {
+                if j - cols[u] > p.max_index_span {
+                    break;
+                }
+                left[nl] = (pts[u].0 - q.0, pts[u].1 - q.1);
+                nl += 1;
+            }
+            let mut nr = 0;
+            for u in v + 1..(v + 1 + p.window).min(pts.len()) {
+                if cols[u] - j > p.max_index_span {
+                    break;
+                }
+                right[nr] = (pts[u].0 - q.0, pts[u].1 - q.1);
+                nr += 1;
+            }
+            // inside one smooth surface: interpolate from both sides at once (no extrapolation,
+            // no curvature bias); that fit alone decides
+            let (ul, ur) = (nl.min(UNION_PER_SIDE), nr.min(UNION_PER_SIDE));
+            if ul >= 2 && ur >= 2 {
+                let mut both = [(0.0, 0.0); 2 * UNION_PER_SIDE];
+                both[..ul].copy_from_slice(&left[..ul]);
+                both[ul..ul + ur].copy_from_slice(&right[..ur]);
+                if let Some(f) = fit_side_k(&both[..ul + ur], p, UNION_FIT_K) {
+                    keep[j] = supported_by(&f, p);
+                    continue;
+                }
+            }
+            let fl = side_prediction(&left[..nl], p);
+            // the usual case: the left side explains the point well inside the mixed-pixel band,
+            // so neither test can remove it and the right side is not needed
+            if let Some(f) = &fl {
+                if !far_from(f, p) && supported_by(f, p) {
+                    keep[j] = true;
+                    continue;
+                }
+            }
+            let fr = side_prediction(&right[..nr], p);
+            let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 3 || !f.nearest);
+            keep[j] = keep_point(fl, fr, p)
+                || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
+        }
+    }
+
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -802,6 +1046,51 @@ mod tests {
         let keep = spike_mask(&xx, &zz, 100, n, &params).unwrap();
         let lost = keep.iter().filter(|&&k| !k).count();
         assert!(lost <= 2, "circle points removed: {lost} of {}", 100 * n);
+    }
+
+    /// The fast filter's keep mask equals the reference implementation's, point for point, on
+    /// scenes that exercise every branch: arcs, steps with mixed pixels, spikes, pairs of
+    /// spikes, dropouts, lone returns, several noise levels and windows.
+    #[test]
+    fn spike_mask_matches_the_reference_bit_for_bit() {
+        let (m, p) = (120usize, 400usize);
+        let e = normals(m * p * 3, 21);
+        let mut x = vec![0.0f64; m * p];
+        let mut z = vec![0.0f64; m * p];
+        for i in 0..m {
+            for j in 0..p {
+                let k = i * p + j;
+                let xv = -60.0 + 0.3 * j as f64 + 0.01 * i as f64;
+                let arc = (80.0f64 * 80.0 - xv * xv).max(0.0).sqrt();
+                let level = if (100 + i % 7..160).contains(&j) { 1.2 } else if (250..260 + i % 5).contains(&j) { -2.0 } else { 0.0 };
+                x[k] = xv;
+                z[k] = arc + level + 0.03 * e[k];
+                // spikes, mixed pixels and dropouts at pseudo-random places
+                let r = e[m * p + k];
+                if r > 2.6 {
+                    z[k] += 3.0 * e[2 * m * p + k];
+                } else if r < -2.8 {
+                    x[k] = f64::NAN;
+                } else if j == 100 + i % 7 {
+                    z[k] -= 0.6;
+                }
+            }
+        }
+        for window in [4usize, 10, 16] {
+            for noise_mm in [0.01, 0.03, 0.1] {
+                let params = SpikeParams { window, noise_mm, ..SpikeParams::default() };
+                let fast = spike_mask(&x, &z, m, p, &params).unwrap();
+                let mut slow = vec![false; m * p];
+                for i in 0..m {
+                    let r = i * p..(i + 1) * p;
+                    reference::spike_mask_profile(&x[r.clone()], &z[r.clone()], &params, &mut slow[r]);
+                }
+                let removed = slow.iter().filter(|&&k| !k).count();
+                assert!(removed > 100, "the scene must exercise the filter: {removed} removed");
+                let differ: Vec<usize> = (0..m * p).filter(|&k| fast[k] != slow[k]).collect();
+                assert!(differ.is_empty(), "window {window}, noise {noise_mm}: {} differ, first {:?}", differ.len(), &differ[..differ.len().min(5)]);
+            }
+        }
     }
 
     #[test]
