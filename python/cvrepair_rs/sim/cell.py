@@ -246,13 +246,14 @@ class Cell:
 
     def marker_truth(self, part_name: str = "marker_part") -> dict[str, Any]:
         """Marker holes: centres in P, the stage reading each was drilled at (the hole axis then
-        points up and toward the robot side, +y_T, at 20..70 deg from vertical), centres in T at
+        points at ``robot.drill_tilt_deg`` from vertical toward the robot side, +y_T), centres in T at
         that reading, and the commanded robot positions (true + drilling error)."""
         part = self.part(part_name)
         mk = part.markers
         T_sp0 = self.mounting(part_name)
         n = mk["centres_P"].shape[0]
-        psi = np.radians(20.0 + 50.0 * ((np.arange(n) * 7) % n) / (n - 1))
+        lo, hi = self.config.robot.drill_tilt_deg
+        psi = np.radians(lo + (hi - lo) * ((np.arange(n) * 7) % n) / (n - 1))
         theta_drill = (np.pi / 2 - psi) - mk["layout"][:, 1]
         theta_drill = np.mod(theta_drill, 2 * np.pi)
         c_T = np.stack([(self.T_table_stage @ Rx(th) @ T_sp0 @ np.append(c, 1.0))[:3] for th, c in zip(theta_drill, mk["centres_P"])])

@@ -133,6 +133,10 @@ class RobotConfig(_Model):
     table_yaw_deg: float = 91.5
     table_tilt_deg: tuple[float, float] = (0.3, -0.2)
     drill_error_mm: float = Field(0.02, ge=0, description="std of the commanded-vs-drilled centre, mm")
+    drill_tilt_deg: tuple[float, float] = Field(
+        (-30.0, 90.0),
+        description="range of the marker holes' axes at drilling, degrees from vertical toward the robot "
+        "(+y_T); the spread is the lever of the rotation about the stage axis (docs/planning.md)")
 
 
 class SimConfig(_Model):
