@@ -77,15 +77,23 @@ def test_calibration_cross_section_and_clay_lump_paper(simulated) -> None:
 
 def test_marker_holes_paper(simulated) -> None:
     """5 mm holes seen at 1 mm pitch: hole floors of 2-4 pixels next to mixed pixels at the
-    rims. Measured (docs/geometry-core.md, seeds 0-2): recall 0.957-0.986, precision
-    0.947-0.957, rim edges kept 0.988-0.995 -- precision and edges just short of the targets on
-    some seeds; asserted at the measured level so a regression fails."""
-    for seed in (0, 1):
+    rims. A short floor is judged parallel to the surface around the hole (filters.rs), so the
+    mixed pixels beside 2-pixel floors go and the floor pixels beside them stay. Measured on
+    the archived scenes, seeds 0-5 (docs/geometry-core.md): recall 0.957-1.000, precision
+    0.973-0.986, rim edges kept 0.994-1.000."""
+    for seed in (0, 1, 2):
         s = score(read_scan(simulated("markers", preset="paper", seed=seed) / "markers.h5", load_truth=True))
         assert s["spikes"] > 50 and s["edges"] > 100
-        assert s["recall"] >= 0.95, s
-        assert s["precision"] >= 0.94, s
-        assert s["edges_kept"] >= 0.985 and s["supported_kept"] >= 0.999, s
+        assert_meets_targets(s, 50)
+
+
+def test_marker_holes_paper_in_memory() -> None:
+    """The same part scanned in memory (float64 depths), seeds 0 and 1: measured recall
+    0.962 / 0.983, precision 1.000 / 0.966, every rim edge kept."""
+    for seed in (0, 1):
+        cell = Cell(SimConfig.preset_config("paper"), seed=seed)
+        s = score(cell.scan_part(cell.part("marker_part"), LONGITUDINAL))
+        assert_meets_targets(s, 50)
 
 
 def test_filtered_reconstruction_drops_spikes_from_the_cloud() -> None:

@@ -1000,7 +1000,7 @@ mod tests {
         let mut max_err: f64 = 0.0;
         for j in 0..f.n_theta() {
             let th = f.theta(j);
-            let (c, s) = (th.cos(), th.sin()); // y, z of the ray
+            let s = th.sin(); // z component of the ray rho (cos, sin)
             // Analytic: the ray rho (c, s) enters the circle |(y, z) - (0, centre_z)| = R.
             let b = s * centre_z;
             let disc = b * b - (centre_z * centre_z - rad * rad);

@@ -42,7 +42,14 @@
 //!   significance, the part of the parabola's offset beyond 1.5 of its standard errors: an
 //!   inflection), one side being a level of at least 4 points and the other of at least 2, both
 //!   including their nearest neighbour. `k_mixed` (2.5) is lower than `k_sigma` because a true
-//!   point next to a step has to be this far from its **own** side too;
+//!   point next to a step has to be this far from its **own** side too. A short side (2-3
+//!   points: a hole floor at coarse pitch) facing a level is judged **parallel to that level**
+//!   (its offset along the level's normal, from the longest run of its nearest 2-3 points that
+//!   is one such line within `3 sigma`; standard error `sigma sqrt(1 + 1/k)`), not by its own
+//!   free line: a free 2-point line extrapolates with 2.5x the noise (it kept mixed pixels
+//!   beside 2-pixel floors) and a free 3-point line through two floor pixels and a mixed pixel
+//!   is a ramp (it removed the true floor pixel beside it). Floors and ledges are parallel to
+//!   the surface they are cut in to within the noise over 1-3 mm;
 //! - *isolated-spike test*: otherwise `q` is kept when one side supports it,
 //!   `|rho| <= max(k_sigma se, floor_mm) + b`;
 //! - *bridge*: when both sides are broken right after their nearest neighbour (support sets of
@@ -53,8 +60,14 @@
 //!
 //! A point with fewer than 2 valid neighbours on both sides cannot be verified and is removed (a
 //! lone return inside a dropout is almost always spurious). Known limits: a hole floor or ledge
-//! seen by 1-2 pixels is removed (it cannot be told from a spike); a mixed pixel next to a
-//! 2-pixel floor may be kept (the floor's 2-point line extrapolates with 2.5x the noise).
+//! seen by 1-2 pixels is removed (it cannot be told from a spike); a mixed pixel less than
+//! about `2.5 sigma sqrt(1.5)` from a 2-pixel floor is kept (it is indistinguishable from it).
+//!
+//! **Speed.** The two-sided fit decides about 97 % of the points of a smooth scan. It is
+//! computed for 4 points at a time in lanes (same operations in the same order, so the mask is
+//! bit-identical to the one-point-at-a-time form, which the tests keep as a reference): its
+//! chain of dependent divisions and square roots is latency-bound, and independent chains
+//! overlap.
 
 //! ## Statistical outliers ([`statistical_outliers`])
 //! `d_i` = mean distance of point i to its `k` nearest other points; with `mu`, `sigma` the mean
@@ -200,6 +213,9 @@ struct SidePrediction {
     /// curvature is below significance): widens the mixed-pixel test, which `bias` itself would
     /// blunt on every flat level.
     mixed_bias: f64,
+    /// Unit direction `(t_x, t_z)` of the support set's principal line (laser frame): the
+    /// level a short side on the other side of a step is judged parallel to.
+    dir: (f64, f64),
 }
 
 /// Fit a side's points (relative to the tested point at the origin) with one smooth curve: a
@@ -271,6 +287,7 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
         n,
         nearest: true,
         mixed_bias: 0.0,
+        dir: (tx, tz),
     };
     if n < 4 {
         if !line_fits {
@@ -328,6 +345,7 @@ fn fit_side_k(points: &[(f64, f64)], p: &SpikeParams, fit_k: f64) -> Option<Side
         n,
         nearest: true,
         mixed_bias: 0.0,
+        dir: (tx, tz),
     })
 }
 
@@ -374,10 +392,39 @@ fn far_from(f: &SidePrediction, p: &SpikeParams) -> bool {
     f.residual.abs() > (p.k_mixed * p.noise_mm * f.se).max(p.floor_mm) + f.mixed_bias
 }
 
-/// Verdict on one point from its two sides' predictions (module docs).
-fn keep_point(left: Option<SidePrediction>, right: Option<SidePrediction>, p: &SpikeParams) -> bool {
+/// A short side (<= 3 points) across a step from a level, refitted with the level's direction
+/// (the floor of a hole, the ledge of a step are parallel to the surface they are cut in): its
+/// `(residual, se)` at the tested point, from the longest run of its nearest `2..=3` points that
+/// is one such line within `FIT_K` noise. `None` when not even the nearest 2 are.
+///
+/// Why: a free line through 2-3 points extrapolates with 1.7-2.5x the noise, and when the third
+/// point is a mixed pixel it tilts into a ramp, so the mixed-pixel test both misses mixed
+/// pixels beside 2-pixel floors and removes true floor pixels beside a ramp. With the slope
+/// known from the level, the offset of k points has standard error `sqrt(1 + 1/k)`.
+fn parallel_prediction(level: &SidePrediction, short: &[(f64, f64)], p: &SpikeParams) -> Option<(f64, f64)> {
+    let (tx, tz) = level.dir;
+    let atx = tx.abs().max(MIN_TX);
+    let depth_sign = if tx >= 0.0 { 1.0 } else { -1.0 };
+    let tol = (FIT_K * p.noise_mm).max(p.floor_mm) * atx;
+    let offset = |q: &(f64, f64)| -tz * q.0 + tx * q.1;
+    (MIXED_SHORT_N..=short.len().min(MIXED_LEVEL_N - 1)).rev().find_map(|k| {
+        let mean = short[..k].iter().map(offset).sum::<f64>() / k as f64;
+        let fits = short[..k].iter().all(|q| (offset(q) - mean).abs() <= tol);
+        // the tested point is at the origin: its offset from the line is -mean
+        fits.then(|| (depth_sign * -mean / atx, (1.0 + 1.0 / k as f64).sqrt()))
+    })
+}
+
+/// Verdict on one point from its two sides' predictions and their neighbours (relative to the
+/// point, nearest first) (module docs).
+fn keep_point(
+    left: Option<SidePrediction>,
+    right: Option<SidePrediction>,
+    left_pts: &[(f64, f64)],
+    right_pts: &[(f64, f64)],
+    p: &SpikeParams,
+) -> bool {
     let supports = |f: &SidePrediction| supported_by(f, p);
-    let far = |f: &SidePrediction| far_from(f, p);
     match (left, right) {
         (None, None) => false,
         (Some(f), None) | (None, Some(f)) => supports(&f),
@@ -386,7 +433,19 @@ fn keep_point(left: Option<SidePrediction>, right: Option<SidePrediction>, p: &S
             // set (a hole floor seen by 3 pixels, one of them mixed) may itself be tilted
             let level = |f: &SidePrediction, n: usize| f.n >= n && f.nearest;
             let levels = (level(&l, MIXED_LEVEL_N) && level(&r, MIXED_SHORT_N)) || (level(&l, MIXED_SHORT_N) && level(&r, MIXED_LEVEL_N));
-            let between = levels && l.residual * r.residual < 0.0 && far(&l) && far(&r);
+            // each side's residual and whether the point is clearly off it; a short side facing
+            // a level is judged parallel to that level
+            let judged = |f: &SidePrediction, other: &SidePrediction, pts: &[(f64, f64)]| {
+                let parallel = (f.n < MIXED_LEVEL_N && level(other, MIXED_LEVEL_N)).then(|| parallel_prediction(other, pts, p)).flatten();
+                match parallel {
+                    Some((residual, se)) => (residual, residual.abs() > (p.k_mixed * p.noise_mm * se).max(p.floor_mm)),
+                    None => (f.residual, far_from(f, p)),
+                }
+            };
+            let between = levels && {
+                let ((rl, far_l), (rr, far_r)) = (judged(&l, &r, left_pts), judged(&r, &l, right_pts));
+                rl * rr < 0.0 && far_l && far_r
+            };
             !between && (supports(&l) || supports(&r))
         }
     }
@@ -415,6 +474,208 @@ fn bridge_supports(l: (f64, f64), r: (f64, f64), p: &SpikeParams) -> bool {
     (w / atx).abs() <= (p.k_sigma * p.noise_mm * se).max(p.floor_mm) + bias / atx
 }
 
+/// Points whose two-sided fits are computed together, one per lane (see [`union_verdicts`]).
+const LANES: usize = 4;
+
+/// Verdicts of the batched two-sided fit, per valid point of a profile.
+const UNION_UNTRIED: u8 = 0;
+const UNION_KEEP: u8 = 1;
+const UNION_REMOVE: u8 = 2;
+/// The full 4 + 4 window is not one smooth surface: the one-sided tests decide.
+const UNION_FAILED: u8 = 3;
+
+/// The two-sided fit ([`fit_side_k`] with `UNION_FIT_K` on the 4 nearest points of each side)
+/// and its support test, for `LANES` points at once: `dx[k][l]`, `dz[k][l]` is neighbour `k`
+/// (left nearest first, then right nearest first) of lane `l`'s point, relative to it.
+///
+/// Why lanes: the scalar fit is a chain of about 15 dependent divisions and square roots, so a
+/// core sits idle waiting on latency. The same arithmetic over independent points, in the same
+/// order as [`fit_side_k`] (bit-identical results: every branch is evaluated and selected), lets
+/// the core overlap the chains and the compiler use packed instructions.
+#[inline(always)]
+fn union_fit_lanes(dx: &[[f64; LANES]; 2 * UNION_PER_SIDE], dz: &[[f64; LANES]; 2 * UNION_PER_SIDE], p: &SpikeParams) -> [u8; LANES] {
+    const N: usize = 2 * UNION_PER_SIDE;
+    let nf = N as f64;
+    let mut mx = [0.0f64; LANES];
+    let mut mz = [0.0f64; LANES];
+    for k in 0..N {
+        for l in 0..LANES {
+            mx[l] += dx[k][l];
+            mz[l] += dz[k][l];
+        }
+    }
+    for l in 0..LANES {
+        mx[l] /= nf;
+        mz[l] /= nf;
+    }
+    let (mut a, mut b, mut c) = ([0.0f64; LANES], [0.0f64; LANES], [0.0f64; LANES]);
+    for k in 0..N {
+        for l in 0..LANES {
+            let (ex, ez) = (dx[k][l] - mx[l], dz[k][l] - mz[l]);
+            a[l] += ex * ex;
+            b[l] += ex * ez;
+            c[l] += ez * ez;
+        }
+    }
+    let (mut tx, mut tz, mut l_max) = ([0.0f64; LANES], [0.0f64; LANES], [0.0f64; LANES]);
+    for l in 0..LANES {
+        let half = 0.5 * (a[l] - c[l]);
+        let root = (half * half + b[l] * b[l]).sqrt();
+        l_max[l] = 0.5 * (a[l] + c[l]) + root;
+        let (u, v) = if a[l] >= c[l] { (l_max[l] - c[l], b[l]) } else { (b[l], l_max[l] - a[l]) };
+        let norm = (u * u + v * v).sqrt();
+        (tx[l], tz[l]) = if norm > 0.0 { (u / norm, v / norm) } else { (1.0, 0.0) };
+    }
+    let mut t = [[0.0f64; LANES]; N];
+    let mut w = [[0.0f64; LANES]; N];
+    let (mut s3, mut s4, mut sw2, mut max_w) = ([0.0f64; LANES], [0.0f64; LANES], [0.0f64; LANES], [0.0f64; LANES]);
+    for k in 0..N {
+        for l in 0..LANES {
+            let (ex, ez) = (dx[k][l] - mx[l], dz[k][l] - mz[l]);
+            let (tk, wk) = (tx[l] * ex + tz[l] * ez, -tz[l] * ex + tx[l] * ez);
+            t[k][l] = tk;
+            w[k][l] = wk;
+            let t2 = tk * tk;
+            s3[l] += t2 * tk;
+            s4[l] += t2 * t2;
+            sw2[l] += wk * t2;
+            let aw = wk.abs();
+            max_w[l] = if aw > max_w[l] { aw } else { max_w[l] };
+        }
+    }
+    let tol_depth = (UNION_FIT_K * p.noise_mm).max(p.floor_mm);
+    let mut out = [UNION_FAILED; LANES];
+    let mut curv_a = [0.0f64; LANES];
+    let mut m2_a = [0.0f64; LANES];
+    let mut beta_a = [0.0f64; LANES];
+    let mut tol_a = [0.0f64; LANES];
+    let mut quad_ok = [false; LANES];
+    // per lane: Some(prediction) of the line / parabola branch, and whether the parabola's own
+    // residual check still has to pass
+    let mut line_pred = [(0.0f64, 0.0f64, 0.0f64); LANES];
+    let mut line_fits = [false; LANES];
+    let mut quad_pred_a = [(0.0f64, 0.0f64); LANES];
+    let mut stage = [0u8; LANES]; // 0: none, 1: line decided, 2: parabola candidate
+    for l in 0..LANES {
+        if l_max[l] <= 1e-18 {
+            continue;
+        }
+        let s2 = l_max[l];
+        let (tq, wq) = (-(tx[l] * mx[l] + tz[l] * mz[l]), tz[l] * mx[l] - tx[l] * mz[l]);
+        let atx = tx[l].abs().max(MIN_TX);
+        let depth_sign = if tx[l] >= 0.0 { 1.0 } else { -1.0 };
+        let tol = tol_depth * atx;
+        tol_a[l] = tol;
+        line_fits[l] = max_w[l] <= tol;
+        let h_line = 1.0 / nf + tq * tq / s2;
+        let line_residual = depth_sign * wq / atx;
+        let line_se = (1.0 + h_line).sqrt();
+        let m2 = s2 / nf;
+        let beta = s3[l] / s2;
+        let srr = s4[l] - m2 * s2 - beta * s3[l];
+        if srr <= 1e-18 * s2 * s2 {
+            line_pred[l] = (line_residual, line_se, 0.0);
+            stage[l] = u8::from(line_fits[l]);
+            continue;
+        }
+        let curv = sw2[l] / srr;
+        let se_c = p.noise_mm * atx / srr.sqrt();
+        let g = tq * tq - m2 - beta * tq;
+        let quad_pred = curv * g;
+        let significant = curv.abs() > CURVATURE_T * se_c;
+        if line_fits[l] && !significant {
+            line_pred[l] = (line_residual, line_se, quad_pred.abs() / atx);
+            stage[l] = 1;
+            continue;
+        }
+        line_pred[l] = (line_residual, line_se, 0.0);
+        if p.min_radius_mm > 0.0 && (2.0 * curv).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
+            stage[l] = u8::from(line_fits[l]);
+            continue;
+        }
+        curv_a[l] = curv;
+        m2_a[l] = m2;
+        beta_a[l] = beta;
+        let h = h_line + g * g / srr;
+        quad_pred_a[l] = (depth_sign * (wq - quad_pred) / atx, (1.0 + h).sqrt());
+        stage[l] = 2;
+        quad_ok[l] = true;
+    }
+    for k in 0..N {
+        for l in 0..LANES {
+            let (tk, wk) = (t[k][l], w[k][l]);
+            if (wk - curv_a[l] * (tk * tk - m2_a[l] - beta_a[l] * tk)).abs() > tol_a[l] {
+                quad_ok[l] = false;
+            }
+        }
+    }
+    let supports = |(residual, se, bias): (f64, f64, f64)| residual.abs() <= (p.k_sigma * p.noise_mm * se).max(p.floor_mm) + bias;
+    for l in 0..LANES {
+        let verdict = |f: (f64, f64, f64)| if supports(f) { UNION_KEEP } else { UNION_REMOVE };
+        out[l] = match stage[l] {
+            1 => verdict(line_pred[l]),
+            2 if quad_ok[l] => verdict((quad_pred_a[l].0, quad_pred_a[l].1, 0.0)),
+            2 if line_fits[l] => verdict(line_pred[l]),
+            _ => UNION_FAILED,
+        };
+    }
+    out
+}
+
+/// Verdicts of the two-sided fit for every valid point of a profile (`pts` relative to nothing,
+/// `cols` their columns) whose 4 nearest neighbours on each side lie within `max_index_span`;
+/// [`UNION_UNTRIED`] for the others (near a profile's end or a dropout gap, or a window < 4).
+fn union_verdicts(cols: &[usize], pts: &[(f64, f64)], p: &SpikeParams) -> Vec<u8> {
+    const H: usize = UNION_PER_SIDE;
+    let np = pts.len();
+    let mut verdict = vec![UNION_UNTRIED; np];
+    if p.window < H || np < 2 * H + 1 {
+        return verdict;
+    }
+    let mut lane_of = [0usize; LANES];
+    let mut dx = [[0.0f64; LANES]; 2 * H];
+    let mut dz = [[0.0f64; LANES]; 2 * H];
+    let mut filled = 0;
+    let mut flush = |filled: usize, lane_of: &[usize; LANES], dx: &mut [[f64; LANES]; 2 * H], dz: &mut [[f64; LANES]; 2 * H]| {
+        // unused lanes repeat lane 0 (computed and discarded)
+        for l in filled..LANES {
+            for k in 0..2 * H {
+                dx[k][l] = dx[k][0];
+                dz[k][l] = dz[k][0];
+            }
+        }
+        let out = union_fit_lanes(dx, dz, p);
+        for l in 0..filled {
+            verdict[lane_of[l]] = out[l];
+        }
+    };
+    for v in H..np - H {
+        let j = cols[v];
+        if j - cols[v - H] > p.max_index_span || cols[v + H] - j > p.max_index_span {
+            continue;
+        }
+        let q = pts[v];
+        // the order of fit_side_k's sums: left nearest first, then right nearest first
+        for k in 0..H {
+            let (lp, rp) = (pts[v - 1 - k], pts[v + 1 + k]);
+            dx[k][filled] = lp.0 - q.0;
+            dz[k][filled] = lp.1 - q.1;
+            dx[H + k][filled] = rp.0 - q.0;
+            dz[H + k][filled] = rp.1 - q.1;
+        }
+        lane_of[filled] = v;
+        filled += 1;
+        if filled == LANES {
+            flush(filled, &lane_of, &mut dx, &mut dz);
+            filled = 0;
+        }
+    }
+    if filled > 0 {
+        flush(filled, &lane_of, &mut dx, &mut dz);
+    }
+    verdict
+}
+
 /// Keep mask of one profile (valid points in column order).
 fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, keep: &mut [bool]) {
     let mut cols: Vec<usize> = Vec::with_capacity(x.len());
@@ -426,10 +687,18 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
             pts.push((xv, zv));
         }
     }
+    let verdict = union_verdicts(&cols, &pts, p);
     let mut left = [(0.0, 0.0); MAX_WINDOW];
     let mut right = [(0.0, 0.0); MAX_WINDOW];
     for v in 0..pts.len() {
         let (j, q) = (cols[v], pts[v]);
+        match verdict[v] {
+            UNION_KEEP | UNION_REMOVE => {
+                keep[j] = verdict[v] == UNION_KEEP;
+                continue;
+            }
+            _ => {}
+        }
         // neighbours relative to q, nearest first: fits stay accurate at hundreds of mm. Only
         // the nearest UNION_PER_SIDE per side are gathered first: the two-sided fit decides
         // about 97 % of the points of a smooth scan, and the rest of the window is gathered
@@ -462,7 +731,7 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
         // inside one smooth surface: interpolate from both sides at once (no extrapolation,
         // no curvature bias); that fit alone decides
         let (ul, ur) = (nl.min(UNION_PER_SIDE), nr.min(UNION_PER_SIDE));
-        if ul >= 2 && ur >= 2 {
+        if ul >= 2 && ur >= 2 && verdict[v] != UNION_FAILED {
             let mut both = [(0.0, 0.0); 2 * UNION_PER_SIDE];
             both[..ul].copy_from_slice(&left[..ul]);
             both[ul..ul + ur].copy_from_slice(&right[..ur]);
@@ -481,14 +750,14 @@ fn spike_mask_profile<F: Copy + Into<f64>>(x: &[F], z: &[F], p: &SpikeParams, ke
         // the usual case: the left side explains the point well inside the mixed-pixel band,
         // so neither test can remove it and the right side is not needed
         if let Some(f) = &fl {
-            if !far_from(f, p) && supported_by(f, p) {
+            if f.n >= MIXED_LEVEL_N && !far_from(f, p) && supported_by(f, p) {
                 keep[j] = true;
                 continue;
             }
         }
         let fr = side_prediction(&right[..nr], p);
         let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 3 || !f.nearest);
-        keep[j] = keep_point(fl, fr, p)
+        keep[j] = keep_point(fl, fr, &left[..nl], &right[..nr], p)
             || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
     }
 }
@@ -765,6 +1034,7 @@ mod reference {
             n,
             nearest: true,
             mixed_bias: 0.0,
+            dir: (tx, tz),
         };
         if n < 4 {
             if !line_fits {
@@ -822,6 +1092,7 @@ mod reference {
             n,
             nearest: true,
             mixed_bias: 0.0,
+            dir: (tx, tz),
         })
     }
 
@@ -905,14 +1176,14 @@ mod reference {
             // the usual case: the left side explains the point well inside the mixed-pixel band,
             // so neither test can remove it and the right side is not needed
             if let Some(f) = &fl {
-                if !far_from(f, p) && supported_by(f, p) {
+                if f.n >= MIXED_LEVEL_N && !far_from(f, p) && supported_by(f, p) {
                     keep[j] = true;
                     continue;
                 }
             }
             let fr = side_prediction(&right[..nr], p);
             let broken = |f: &Option<SidePrediction>| f.as_ref().is_none_or(|f| f.n <= 3 || !f.nearest);
-            keep[j] = keep_point(fl, fr, p)
+            keep[j] = keep_point(fl, fr, &left[..nl], &right[..nr], p)
                 || (nl >= 1 && nr >= 1 && broken(&fl) && broken(&fr) && bridge_supports(left[0], right[0], p));
         }
     }
@@ -1076,7 +1347,7 @@ mod tests {
                 }
             }
         }
-        for window in [4usize, 10, 16] {
+        for window in [3usize, 4, 10, 16] {
             for noise_mm in [0.01, 0.03, 0.1] {
                 let params = SpikeParams { window, noise_mm, ..SpikeParams::default() };
                 let fast = spike_mask(&x, &z, m, p, &params).unwrap();
@@ -1091,6 +1362,40 @@ mod tests {
                 assert!(differ.is_empty(), "window {window}, noise {noise_mm}: {} differ, first {:?}", differ.len(), &differ[..differ.len().min(5)]);
             }
         }
+    }
+
+    /// A hole floor of 2-3 pixels beside a mixed pixel (the paper scanner's marker holes at
+    /// 1 mm pitch): the floor is judged parallel to the surface, so the mixed pixel goes and the
+    /// floor pixels stay, including the one beside the mixed pixel and the one beside the
+    /// camera's shadow (NaN). Depths as measured on the simulated paper marker part.
+    #[test]
+    fn short_hole_floors_beside_mixed_pixels() {
+        let surface = |j: usize| 5.0 + 0.06 * [1.0, -1.0, 0.5, -0.5, 0.0][j % 5];
+        let run = |floor: &[(usize, f64)], mixed: usize, mixed_z: f64, shadow: Option<usize>| {
+            let n = 48;
+            let x: Vec<f64> = (0..n).map(|j| j as f64).collect();
+            let mut z: Vec<f64> = (0..n).map(surface).collect();
+            for &(j, d) in floor {
+                z[j] = d;
+            }
+            z[mixed] = mixed_z;
+            if let Some(j) = shadow {
+                z[j] = f64::NAN;
+            }
+            let params = SpikeParams { noise_mm: 0.1, ..SpikeParams::default() };
+            spike_mask(&x, &z, 1, n, &params).unwrap()
+        };
+        // surface | shadow | 3-pixel floor | mixed | surface: the first floor pixel's right side
+        // is floor, floor, mixed -- a free 3-point line through them is a ramp
+        let keep = run(&[(22, 2.13), (23, 2.10), (24, 2.05)], 25, 2.77, Some(21));
+        assert!(keep[22] && keep[23] && keep[24], "floor removed: {:?}", &keep[20..27]);
+        assert!(!keep[25], "mixed pixel kept");
+        assert!(keep[..21].iter().all(|&k| k) && keep[26..].iter().all(|&k| k));
+        // surface | 2-pixel floor | mixed 0.8 mm above it | surface: a free 2-point line
+        // extrapolates with 2.5x the noise and would keep the mixed pixel
+        let keep = run(&[(21, 2.0), (22, 2.23)], 23, 2.96, None);
+        assert!(!keep[23], "mixed pixel kept: {:?}", &keep[19..26]);
+        assert!(keep[..21].iter().all(|&k| k) && keep[24..].iter().all(|&k| k));
     }
 
     #[test]
@@ -1171,3 +1476,4 @@ mod tests {
         assert!(estimate_normals(&pts, 10, Viewpoints::PerPoint(&views[..3])).is_err());
     }
 }
+
