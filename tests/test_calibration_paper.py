@@ -70,3 +70,17 @@ def test_printed_equation_6_differs_from_rodrigues():
 def test_unsolvable_input_gives_finite_numbers_not_nan():
     sol = solve_paper_equations(1.2, math.pi, math.pi / 2, math.pi / 2)
     assert all(math.isfinite(sol[k]) for k in ("x_A_mm", "x_ra", "alpha_rc_deg", "d_rc_mm"))
+
+
+def test_compensation_summary_is_the_rms_of_per_profile_medians() -> None:
+    """Against np.median per profile, with points out of profile order and an empty profile."""
+    from cvrepair_rs.calibrate import compensation_summary
+
+    rng = np.random.default_rng(3)
+    profile = rng.integers(0, 40, 4000)
+    profile[profile == 5] = 6
+    dev = rng.normal(0.0, 0.02, 4000) + 0.01 * np.sin(profile)
+    med = np.array([np.median(dev[profile == k]) for k in range(40) if np.any(profile == k)])
+    s = compensation_summary(dev, profile, 40)
+    assert s["systematic_rms_mm"] == pytest.approx(np.sqrt(np.mean(med**2)), rel=1e-12)
+    assert s["max_abs_profile_median_mm"] == pytest.approx(np.abs(med).max(), rel=1e-12)

@@ -458,12 +458,15 @@ def _joint(x, z, th, st, poses, centre, radius, free_rot, free_tr, free_centre, 
     """The joint fit, coarse to fine: on scans of many profiles the iterations from the initial
     guess run on every ``stride``-th profile, and the full data only polish the result (a few
     iterations) and give the covariance."""
-    M = x.shape[0]
+    M, P = x.shape
     stride = max(1, M // 300)
     args = (list(map(float, centre)), float(radius), free_rot, free_tr, free_centre, bool(free_radius), params.robust)
     if stride > 1:
-        sub = slice(None, None, stride)
-        coarse = _native.fit_cylinder_joint(*(np.ascontiguousarray(a[sub]) for a in (x, z, th, st)), poses, *args,
+        # every few points of every stride-th profile: the coarse solution only has to land
+        # inside the full data's quadratic basin, where one Gauss-Newton step polishes it
+        sub = (slice(None, None, stride), slice(None, None, max(1, P // 250)))
+        coarse = _native.fit_cylinder_joint(np.ascontiguousarray(x[sub]), np.ascontiguousarray(z[sub]),
+                                            *(np.ascontiguousarray(a[sub[0]]) for a in (th, st)), poses, *args,
                                             params.max_iter, 50, list(prior))
         poses = np.ascontiguousarray(coarse["T_stage_laser"])
         args = (list(map(float, coarse["centre"])), float(coarse["radius"])) + args[2:]
@@ -568,7 +571,9 @@ def _calibrate_other_mount(scan: Scan, T_table_stage: np.ndarray, T_stage_part0:
         # moves the trace height one to one). Sensitivities from warm-started refits on every few
         # profiles, one per cylinder parameter, then J C J^T is added.
         sub = slice(None, None, max(1, x.shape[0] // 150))
-        xs_, zs_, ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (x, z, th, st))
+        cols = slice(None, None, max(1, x.shape[1] // 250))
+        xs_, zs_ = (np.ascontiguousarray(a[sub, cols]) for a in (x, z))
+        ts_, ss_ = (np.ascontiguousarray(a[sub]) for a in (th, st))
         start = np.ascontiguousarray(fit["T_stage_laser"])
         cyl0 = np.array(centre + [radius])
 
@@ -631,14 +636,22 @@ def radial_deviation(scan: Scan, T_table_laser: np.ndarray, T_table_stage: np.nd
 def compensation_summary(dev: np.ndarray, profile: np.ndarray, n_profiles: int) -> dict[str, float]:
     """Systematic radial deviation: the RMS over profiles of each profile's median deviation
     (the scanner noise averages out; what remains is mis-calibration), plus the point RMS."""
-    # Per-profile medians from one lexicographic sort (profile, deviation).
-    order = np.lexsort((dev, profile))
-    p_sorted, d_sorted = profile[order], dev[order]
-    starts = np.flatnonzero(np.r_[True, p_sorted[1:] != p_sorted[:-1]])
-    ends = np.r_[starts[1:], p_sorted.size]
-    lo, hi = (starts + ends - 1) // 2, (starts + ends) // 2
-    med = 0.5 * (d_sorted[lo] + d_sorted[hi])
-    inl = np.abs(dev - np.median(dev)) < 5 * 1.4826 * np.median(np.abs(dev - np.median(dev))) + 1e-9
+    # Per-profile medians from one row-wise sort of a (profiles, most points) grid: points come
+    # grouped by profile from the frame chain, so each point's column is its rank in its group.
+    profile = np.asarray(profile, dtype=np.int64)
+    if profile.size and np.any(profile[1:] < profile[:-1]):
+        order = np.argsort(profile, kind="stable")
+        profile, dev = profile[order], dev[order]
+    counts = np.bincount(profile, minlength=n_profiles)
+    col = np.arange(profile.size) - (np.cumsum(counts) - counts)[profile]
+    grid = np.full((counts.size, max(1, int(counts.max(initial=0)))), np.inf)
+    grid[profile, col] = dev
+    grid.sort(axis=1)
+    rows = np.flatnonzero(counts)
+    c = counts[rows]
+    med = 0.5 * (grid[rows, (c - 1) // 2] + grid[rows, c // 2])
+    centre = np.median(dev)
+    inl = np.abs(dev - centre) < 5 * 1.4826 * np.median(np.abs(dev - centre)) + 1e-9
     return {"systematic_rms_mm": float(np.sqrt(np.mean(med ** 2))), "max_abs_profile_median_mm": float(np.abs(med).max()),
             "point_rms_mm": float(np.sqrt(np.mean(dev[inl] ** 2)))}
 
