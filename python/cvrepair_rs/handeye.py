@@ -67,6 +67,14 @@ class HandEyeParams(BaseModel):
     max_centre_std_mm: float = Field(0.5, gt=0, description="posterior centre std above this: ill-constrained hole")
     shadow_labels: bool = Field(True, description="count rays that returned nothing between two surface samples of a "
                                 "profile as inside the hole (the triangulation shadow); off reproduces the biased labels")
+    weighted_fit: bool = Field(True, description="weight each marker in the rigid fit by the inverse of its covariance "
+                               "(the hole centre's posterior covariance plus drill_error_mm^2 per axis) instead of equally")
+    drill_error_mm: float = Field(0.02, ge=0, description="std per axis of the robot's drilling position (commanded vs "
+                                  "drilled), for weighting the fit; 0 = trust the detection covariance alone")
+    entry_labels: bool = Field(False, description="also label inside the point where each floor sample's laser ray "
+                               "enters the hole (crosses the surface level); measured: slightly smaller centre scatter "
+                               "(0.044 / 0.049 against 0.047 / 0.052 mm axial / tangential over 16 paper seeds) but a "
+                               "larger mean tangential offset on some seeds (+0.020 mm on seed 0), so off by default")
 
 
 # ----------------------------------------------------------------------------------- markers CSV
@@ -139,13 +147,51 @@ def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
-def robust_rigid_fit(src: np.ndarray, dst: np.ndarray, params: HandEyeParams | None = None) -> dict[str, Any]:
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) cross-product matrices of the rows of ``v``."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+def weighted_rigid(src: np.ndarray, dst: np.ndarray, W: np.ndarray, T0: np.ndarray | None = None) -> np.ndarray:
+    """Rigid ``dst ~ R src + t`` minimising ``sum_i r_i^T W_i r_i`` with ``r_i = R src_i + t -
+    dst_i`` and per-point 3x3 information matrices ``W`` (n, 3, 3) (inverse covariances of the
+    residuals): Gauss-Newton on a rotation vector about ``T0`` (default Umeyama). Returns 4x4."""
+    T = umeyama(src, dst) if T0 is None else T0.copy()
+    for _ in range(30):
+        q = src @ T[:3, :3].T
+        r = q + T[:3, 3] - dst
+        J = np.concatenate([-_skew(q), np.broadcast_to(np.eye(3), (len(src), 3, 3))], axis=2)  # d r / d(omega, t)
+        A = np.einsum("nki,nkl,nlj->ij", J, W, J)
+        g = np.einsum("nki,nkl,nl->i", J, W, r)
+        step = np.linalg.solve(A + 1e-12 * np.eye(6), -g)
+        w = step[:3]
+        th = float(np.linalg.norm(w))
+        K = _skew(w[None])[0]
+        dR = np.eye(3) + (math.sin(th) / th * K + (1 - math.cos(th)) / th**2 * K @ K if th > 1e-15 else K)
+        Tn = np.eye(4)
+        Tn[:3, :3] = dR @ T[:3, :3]
+        Tn[:3, 3] = T[:3, 3] + step[3:]
+        T = Tn
+        if np.abs(step).max() < 1e-13:
+            break
+    return T
+
+
+def robust_rigid_fit(src: np.ndarray, dst: np.ndarray, params: HandEyeParams | None = None,
+                     cov: np.ndarray | None = None) -> dict[str, Any]:
     """Rigid ``dst ~ T src`` by IRLS (Huber weights on residual norms, robust sigma from the
     MAD) with outlier rejection; returns ``T``, ``inliers`` (bool mask), ``residuals`` (all, mm),
-    ``weights``, ``sigma``."""
+    ``weights``, ``sigma``. ``cov`` (n, 3, 3): covariance of each residual (mm^2, ``dst``'s
+    frame); the fit then weights each residual by its inverse times the Huber weight (generalised
+    least squares), else every residual is isotropic with equal weight (Umeyama)."""
     p = params or HandEyeParams()
     n = len(src)
     inl = np.ones(n, dtype=bool)
+    info = None if cov is None else np.linalg.inv(np.asarray(cov, float))
+    if info is not None:
+        info = info / np.mean(np.trace(info, axis1=1, axis2=2)) * 3.0  # scale-free: only relative weights matter
     T = umeyama(src, dst)
     sigma = 0.0
     w = np.ones(n)
@@ -155,7 +201,10 @@ def robust_rigid_fit(src: np.ndarray, dst: np.ndarray, params: HandEyeParams | N
             sigma = max(1.4826 * float(np.median(res[inl])), 1e-6)
             k = p.huber_k * sigma
             w = np.where(res <= k, 1.0, k / np.maximum(res, 1e-12)) * inl
-            T_new = umeyama(src[inl], dst[inl], w[inl])
+            if info is None:
+                T_new = umeyama(src[inl], dst[inl], w[inl])
+            else:
+                T_new = weighted_rigid(src[inl], dst[inl], info[inl] * w[inl, None, None], T)
             if np.abs(T_new - T).max() < 1e-12:
                 T = T_new
                 break
@@ -260,9 +309,16 @@ def _clusters(ij: np.ndarray) -> np.ndarray:
     return np.array([cells[k] for k in keys], dtype=np.int64)
 
 
-def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, Any]:
+#: Assumed std of a hole centre along the part's surface normal (the fitted cylinder's radius
+#: error, common to all holes; thousands of points fix it to a few micrometres), mm.
+RADIAL_STD_MM = 0.005
+
+
+def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.ndarray | None = None) -> dict[str, Any]:
     """Find drilled holes in a reconstructed cloud (S0 frame; needs ``profile`` and ``index``
-    provenance). Returns ``holes`` (list of dicts: ``centre_S0`` (3,), ``status`` "ok" or
+    provenance). ``rays`` (N, 3): unit direction of each point's laser ray toward the scanner, in
+    the cloud's frame (:func:`laser_ray_directions`); with it (and ``entry_labels``) every floor
+    sample also labels, as inside, the point where its ray crosses the surface level. Returns ``holes`` (list of dicts: ``centre_S0`` (3,), ``status`` "ok" or
     "rejected", ``reason``, ``n_rim``, ``rim_rms_mm``, ``radius_mm``, ``coverage_deg``,
     ``axial_mm``, ``arc_mm``) and the fitted cylinder."""
     p = params or HandEyeParams()
@@ -275,6 +331,28 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
     rho = np.hypot(L[:, 1], L[:, 2])
     h = rho - r
     deep = h < -p.hole_depth_threshold_mm
+    # Where the laser ray of every point below the surface crosses the fitted cylinder (surface
+    # level), as (s, phi); NaN where unknown. A ray that reached a hole floor travelled through
+    # air, so it entered the hole inside the rim: an "inside" label at the surface, exact for any
+    # wall geometry. On the side of a hole nearer the scanner's fan centre the ray leaves the
+    # floor sample ~ depth * tan(fan angle) further from the rim than it entered (0.45 mm for 3 mm
+    # at 8.5 deg on the paper cell), so the floor samples alone leave that side loosely bounded;
+    # across the arc the entry is also at the surface radius, not compressed by (R - depth) / R.
+    ent_s = np.full(len(P), np.nan)
+    ent_phi = np.full(len(P), np.nan)
+    if rays is not None and p.entry_labels:
+        j = np.flatnonzero(deep)
+        Ld = np.asarray(rays, float)[j] @ Rf
+        Lp = L[j]
+        a = Ld[:, 1] ** 2 + Ld[:, 2] ** 2
+        b = 2 * (Lp[:, 1] * Ld[:, 1] + Lp[:, 2] * Ld[:, 2])
+        c = Lp[:, 1] ** 2 + Lp[:, 2] ** 2 - r * r  # < 0: the point is inside the cylinder
+        disc = b * b - 4 * a * c
+        good = (a > 1e-12) & (disc >= 0) & (c < 0)
+        tq = np.where(good, (-b + np.sqrt(np.where(good, disc, 0.0))) / (2 * np.where(good, a, 1.0)), np.nan)
+        Q = Lp + tq[:, None] * Ld
+        ent_s[j] = Q[:, 0]
+        ent_phi[j] = np.arctan2(Q[:, 2], Q[:, 1])
     holes: list[dict[str, Any]] = []
     if deep.sum() < p.min_hole_points:
         return {"holes": holes, "cylinder": {"point": c0, "axis": u, "radius_mm": r}}
@@ -363,19 +441,38 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
         # obliquely, mixed pixels, carry no clean label). Inside labels only at the floor depth: a
         # mixed pixel straddling the rim reports a depth between surface and floor, and would
         # otherwise label a point outside the rim "inside".
-        win = near & (np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1]) < rr + 1.8)
-        ring = win & (np.abs(np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1]) - rr) < 1.6)
-        lat = np.stack([s, rho * np.sin(dphi)], 1)
-        lat_in = np.stack([s, (r if p.hole_walls == "radial" else rho) * np.sin(dphi)], 1)
-        inside = lat_in[ring & (np.abs(h - floor) < p.surface_tol_mm)]
+        def rim_labels(cc: np.ndarray, rr: float, near: np.ndarray = near, dphi: np.ndarray = dphi, phc: float = phc,
+                   floor: float = floor) -> tuple[np.ndarray, np.ndarray, int, int]:
+            """Inside and outside labels within 1.6 mm of the rim circle (cc, rr), and how many of
+            the inside ones are shadow and ray-entry labels."""
+            dist = np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1])
+            win = near & (dist < rr + 1.8)
+            ring = win & (np.abs(dist - rr) < 1.6)
+            lat = np.stack([s, rho * np.sin(dphi)], 1)
+            lat_in = np.stack([s, (r if p.hole_walls == "radial" else rho) * np.sin(dphi)], 1)
+            is_floor = win & (np.abs(h - floor) < p.surface_tol_mm)
+            inside = lat_in[ring & is_floor]
+            entry = np.zeros((0, 2))
+            if rays is not None and p.entry_labels:
+                k = np.flatnonzero(is_floor & np.isfinite(ent_s))
+                dph = (ent_phi[k] - phc + math.pi) % (2 * math.pi) - math.pi
+                entry = np.stack([ent_s[k], r * np.sin(dph)], 1)
+                entry = entry[np.abs(np.hypot(entry[:, 0] - cc[0], entry[:, 1] - cc[1]) - rr) < 1.6]
+                inside = np.concatenate([inside, entry])
+            shadow = np.zeros((0, 2))
+            if p.shadow_labels:
+                shadow = _shadowed_rays(np.flatnonzero(win & (np.abs(h) < p.surface_tol_mm)), prof, pix, lat, skey, 2 * rr + 3.0)
+                if len(shadow):
+                    shadow = shadow[np.abs(np.hypot(shadow[:, 0] - cc[0], shadow[:, 1] - cc[1]) - rr) < 1.6]
+                    inside = np.concatenate([inside, shadow])
+            return _thin(inside), _thin(lat[ring & (np.abs(h) < p.surface_tol_mm)]), len(shadow), len(entry)
+
+        rec["_inside"], rec["_outside"], n_shadow, n_entry = rim_labels(cc, rr)
+        rec["_labels"] = rim_labels
+        rec["_rough_radius"] = rr
+        rec["n_entry_labels"] = n_entry
         if p.shadow_labels:
-            shadow = _shadowed_rays(np.flatnonzero(win & (np.abs(h) < p.surface_tol_mm)), prof, pix, lat, skey, 2 * rr + 3.0)
-            if len(shadow):
-                shadow = shadow[np.abs(np.hypot(shadow[:, 0] - cc[0], shadow[:, 1] - cc[1]) - rr) < 1.6]
-                inside = np.concatenate([inside, shadow])
-            rec["n_shadow_labels"] = int(len(shadow))
-        rec["_inside"] = _thin(inside)
-        rec["_outside"] = _thin(lat[ring & (np.abs(h) < p.surface_tol_mm)])
+            rec["n_shadow_labels"] = n_shadow
         rec["_frame"] = (phc, cc.copy())
         if s[members].min() < s_lo + 1.0 or s[members].max() > s_hi - 1.0:
             rec.update(status="rejected", reason="partial: the hole touches the end of the scanned surface")
@@ -398,14 +495,31 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
                 r_hole += 0.05 * 0.5 * (a - c) / den
         for h_ in ok:
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, h_["_frame"][1], 1.2, 0.04)
+            # The labels were taken within 1.6 mm of the rough rim circle; where that circle is off
+            # (a poor stage-1 rim fit) part of the real rim falls outside the band and the labels
+            # are one-sided (seed 12 of the paper cell: a centre 0.43 mm off with a posterior std
+            # of 0.04 mm). Take them again about the posterior centre and the common radius.
+            phc, cc0 = h_["_frame"]
+            if np.linalg.norm(mean - cc0) > 0.1 or abs(h_["_rough_radius"] - r_hole) > 0.1:
+                h_["_inside"], h_["_outside"], n_shadow, n_entry = h_["_labels"](mean, r_hole)
+                h_["n_entry_labels"] = n_entry
+                if p.shadow_labels:
+                    h_["n_shadow_labels"] = n_shadow
+                mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 1.2, 0.04)
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.3, 0.015)
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.12, 0.004)
             phc, _ = h_["_frame"]
             phi_c = phc + math.asin(max(-1.0, min(1.0, mean[1] / r)))
             centre_local = np.array([mean[0], r * math.cos(phi_c), r * math.sin(phi_c)])
             std = float(math.sqrt(max(np.trace(cov), 0.0)))
+            # Covariance in S0: the posterior's (s, y) mapped by d(centre)/d(s, y); along the
+            # surface normal the centre is the fitted cylinder's, shared by every hole and far
+            # better known than the rim (RADIAL_STD_MM).
+            J = np.stack([Rf[:, 0], Rf @ np.array([0.0, -math.sin(phi_c), math.cos(phi_c)]) / math.cos(phi_c - phc)], 1)
+            n_out = Rf @ np.array([0.0, math.cos(phi_c), math.sin(phi_c)])
+            cov3 = J @ cov @ J.T + RADIAL_STD_MM**2 * np.outer(n_out, n_out)
             h_.update(centre_S0=c0 + Rf @ centre_local, axial_mm=float(mean[0]), arc_mm=phi_c * r, radius_mm=r_hole,
-                      centre_std_mm=std, crossing_centre_shift_mm=float(np.linalg.norm(mean - h_["_frame"][1])))
+                      centre_std_mm=std, centre_cov_S0=cov3, crossing_centre_shift_mm=float(np.linalg.norm(mean - h_["_frame"][1])))
             out_rel = h_["_outside"] - mean
             close = np.abs(np.linalg.norm(out_rel, axis=1) - r_hole) < 0.8
             ang = np.sort(np.degrees(np.arctan2(out_rel[close, 1], out_rel[close, 0])))
@@ -427,9 +541,57 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None) -> dict[str, A
                     h_.update(status="rejected", reason=f"spiky: {100 * frac:.0f}% of the samples around the rim contradict a "
                                                         f"round hole (> {100 * p.max_mislabelled_fraction:.0f}%)")
     for h_ in holes:
-        for key in ("_inside", "_outside", "_frame"):
+        for key in ("_inside", "_outside", "_frame", "_labels", "_rough_radius"):
             h_.pop(key, None)
     return {"holes": holes, "cylinder": {"point": c0, "axis": u, "radius_mm": r}}
+
+
+def fan_slopes(scan: Any) -> tuple[np.ndarray, float]:
+    """Slope ``dx_L/dz_L`` of each pixel's laser ray (P,) in the laser plane, fitted to the scan
+    itself, and the fit's RMS residual in x (mm).
+
+    A line scanner's rays fan out from one emitter, so ray i is ``x = a_i + b_i z`` with ``a_i``
+    and ``b_i`` both linear in the pixel index i (for an emitter at height S above the reference
+    plane, ``b_i = -a_i / S``). Every valid sample of pixel i lies on its ray (depth noise moves
+    it along the ray), so four linear parameters are fitted to all samples; the holes' floors and
+    the part's run-out give the depth spread that fixes the slopes. No standoff is needed (the
+    archive does not store one)."""
+    x, z = np.asarray(scan.x, float), np.asarray(scan.z, float)
+    i = np.broadcast_to(np.arange(x.shape[1], dtype=float), x.shape)
+    ok = np.isfinite(x) & np.isfinite(z)
+    xi, zi, ii = x[ok], z[ok], i[ok]
+    A = np.stack([np.ones_like(ii), ii, zi, ii * zi], 1)
+    w = np.ones(len(xi))
+    sol = np.zeros(4)
+    for _ in range(3):  # two Tukey reweightings drop the rare off-ray sample
+        sol, *_ = np.linalg.lstsq(A * w[:, None], xi * w, rcond=None)
+        res = xi - A @ sol
+        s = max(1.4826 * float(np.median(np.abs(res))), 1e-4)
+        tt = res / (4.685 * s)
+        w = np.where(np.abs(tt) < 1, (1 - tt * tt) ** 2, 0.0)
+    res = xi - A @ sol
+    rms = float(np.sqrt(np.mean(res[w > 0] ** 2))) if (w > 0).any() else math.inf
+    return sol[2] + sol[3] * np.arange(x.shape[1], dtype=float), rms
+
+
+def laser_ray_directions(scan: Any, cloud: Any, reconstruct_kw: dict[str, Any], step_mm: float = 1.0) -> np.ndarray:
+    """Unit direction (N, 3) of each point's laser ray toward the scanner, in ``cloud``'s frame.
+
+    Each profile sample is moved ``step_mm`` toward the scanner along its pixel's ray
+    (:func:`fan_slopes`) and reconstructed with the same poses (``reconstruct_kw``), so the
+    direction is mapped by exactly the transforms that placed the point."""
+    from dataclasses import replace
+
+    from cvrepair_rs.reconstruct import reconstruct
+
+    slope, _ = fan_slopes(scan)
+    moved = replace(scan, x=(np.asarray(scan.x, float) + slope[None, :] * step_mm).astype(scan.x.dtype),
+                    z=(np.asarray(scan.z, float) + step_mm).astype(scan.z.dtype))
+    c2 = reconstruct(moved, **reconstruct_kw)
+    if len(c2.points) != len(cloud.points) or not (np.array_equal(c2.profile, cloud.profile) and np.array_equal(c2.index, cloud.index)):
+        raise CalibrationError("handeye: moving the samples along their rays changed which are valid (out of range?)")
+    d = np.asarray(c2.points, float) - np.asarray(cloud.points, float)
+    return d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
 
 
 def _shadowed_rays(surf: np.ndarray, prof: np.ndarray, pix: np.ndarray, lat: np.ndarray, skey: np.ndarray,
@@ -592,8 +754,9 @@ def handeye(scan: Any, markers_csv: str | os.PathLike[str] | dict[str, np.ndarra
     where = str(markers_csv) if not isinstance(markers_csv, dict) else "markers"
     check_marker_geometry(mk["c_R"], where, p.collinear_ratio)
     T_tl, T_ts, pose_src = _poses(scan, calibration)
-    cloud = reconstruct(scan, frame="part", T_table_laser=T_tl, T_table_stage=T_ts, T_stage_part0=np.eye(4))
-    det = detect_holes(cloud, p)
+    kw = {"frame": "part", "T_table_laser": T_tl, "T_table_stage": T_ts, "T_stage_part0": np.eye(4)}
+    cloud = reconstruct(scan, **kw)
+    det = detect_holes(cloud, p, rays=laser_ray_directions(scan, cloud, kw) if p.entry_labels else None)
     ok = [h for h in det["holes"] if h["status"] == "ok"]
     if len(ok) < 3:
         raise CalibrationError(f"handeye: only {len(ok)} usable marker hole(s) found in the scan (of {len(det['holes'])} "
@@ -607,7 +770,18 @@ def handeye(scan: Any, markers_csv: str | os.PathLike[str] | dict[str, np.ndarra
     c_T = np.stack([(T_ts @ Rx(mk["theta"][i]) @ np.append(centres[assign[i]], 1.0))[:3] for i in matched])
     c_R = mk["c_R"][matched]
     check_marker_geometry(c_R, f"{where} (matched markers)", p.collinear_ratio)
-    fit = robust_rigid_fit(c_T, c_R, p)
+    cov_R = None
+    if p.weighted_fit:
+        # Residual covariance in the robot frame: the detection's (S0 -> table at the drilling angle
+        # -> robot, with the rotation of the unweighted fit; weights are insensitive to it) plus the
+        # robot's isotropic drilling error.
+        R0 = umeyama(c_T, c_R)[:3, :3]
+        cov_R = []
+        for i in matched:
+            A = R0 @ (T_ts @ Rx(mk["theta"][i]))[:3, :3]
+            cov_R.append(A @ np.asarray(ok[assign[i]]["centre_cov_S0"]) @ A.T + p.drill_error_mm**2 * np.eye(3))
+        cov_R = np.stack(cov_R)
+    fit = robust_rigid_fit(c_T, c_R, p, cov_R)
     T = fit["T"]
     inl = fit["inliers"]
     if inl.sum() < 3:
@@ -618,7 +792,7 @@ def handeye(scan: Any, markers_csv: str | os.PathLike[str] | dict[str, np.ndarra
         keep = inl.copy()
         keep[k] = False
         if keep.sum() >= 3:
-            Tk = robust_rigid_fit(c_T[keep], c_R[keep], p)["T"]
+            Tk = robust_rigid_fit(c_T[keep], c_R[keep], p, None if cov_R is None else cov_R[keep])["T"]
             loo[k] = float(np.linalg.norm(_apply(Tk, c_T[k:k + 1])[0] - c_R[k]))
     res = fit["residuals"]
     markers = []
