@@ -9,7 +9,7 @@ import pytest
 from cvrepair_rs.archive import read_scan
 from cvrepair_rs.errors import CalibrationError, InputError
 from cvrepair_rs.frames import inv, rotation_angle_deg
-from cvrepair_rs.handeye import HandEyeParams, handeye, read_markers_csv, robust_rigid_fit, umeyama
+from cvrepair_rs.handeye import HandEyeParams, handeye, read_markers_csv, robust_rigid_fit, umeyama, weighted_rigid
 from cvrepair_rs.frames import Rx, Rz, translation
 
 # Defaults: the detector works on the default simulated cell without being told the drill size
@@ -77,7 +77,7 @@ def test_paper_cell_meets_every_goal(paper) -> None:
     dt, dr = _errors(res, scan.truth["T_robot_table"])
     assert res["rms_residual_mm"] <= 0.5 and res["max_residual_mm"] <= 0.5
     assert dt <= 0.3, dt
-    assert dr <= 0.05, dr  # measured 0.025 deg (seed 0)
+    assert dr <= 0.05, dr  # measured 0.033 deg (seed 0; drilling floor 0.013)
     assert res["n_markers_used"] >= 12
     used = [m for m in res["markers"] if m["used"]]
     assert all(m["loo_error_mm"] is not None and m["loo_error_mm"] < 0.6 for m in used)
@@ -103,21 +103,47 @@ def test_the_triangulation_shadow_no_longer_biases_the_centres(paper) -> None:
     assert abs(e[:, 0].mean()) <= 0.02 and np.abs(e).max() <= 0.15
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", list(range(1, 16)))
 def test_paper_cell_over_seeds(simulated, seed) -> None:
-    """Other seeds (noise, dropouts, artefacts, stage jitter, drilling error). The 0.05 deg goal
-    is met by the detection itself (fit against the holes' true robot positions); the full
-    result also carries the robot's drilling error, whose floor with this layout (16 markers on
-    a 50-degree arc) is itself 0.02-0.1 deg depending on the seed (docs/planning.md)."""
+    """Other seeds (noise, dropouts, artefacts, stage jitter, drilling error). With the holes
+    drilled over -30..90 deg and the markers weighted by their covariance, the 0.05 deg goal is
+    met on every seed 0-15 (measured 0.014-0.050 deg, median 0.030; docs/planning.md)."""
     folder = simulated("markers", seed=seed)
     scan = read_scan(folder / "markers.h5", load_truth=True)
     res = handeye(scan, folder / "markers.csv", _truth_calibration(scan), params=PARAMS)
     dt, dr = _errors(res, scan.truth["T_robot_table"])
-    assert res["rms_residual_mm"] <= 0.5 and dt <= 0.3, (res["rms_residual_mm"], dt)
+    assert res["rms_residual_mm"] <= 0.5 and dt <= 0.3, (res["rms_residual_mm"], dt)  # measured <= 0.088 / 0.038 mm
     assert abs(_centre_errors(res, scan)[:, 1].mean()) <= 0.015
+    assert np.abs(_centre_errors(res, scan)).max() <= 0.2  # no hole far off (seed 12 had one at 0.43 mm before relabelling)
     det = _detection_only_rotation_deg(res, scan)
-    assert det <= 0.06, det  # measured 0.029 / 0.055 deg (goal 0.05; the centres scatter ~0.045 mm each at 1 mm pitch)
-    assert dr <= _drill_floor_deg(scan) + 0.03, (dr, _drill_floor_deg(scan))  # measured 0.058 / 0.085 (floor 0.063 / 0.059)
+    assert det <= 0.06, det  # measured 0.016-0.052 deg (equal weights; the centres scatter ~0.045 mm each at 1 mm pitch)
+    assert dr <= _drill_floor_deg(scan) + 0.03, (dr, _drill_floor_deg(scan))
+    assert dr <= 0.05, dr  # the goal; measured max 0.0498 (seed 5, drilling floor 0.038)
+
+
+def test_weighted_rigid_fit_uses_the_covariances() -> None:
+    """Residuals with anisotropic covariance: the generalised least-squares fit beats Umeyama's
+    equal weights, and with isotropic equal covariances it is Umeyama."""
+    rng = np.random.default_rng(5)
+    T = translation(600, -100, -300) @ Rz(1.6) @ Rx(0.01)
+    src = rng.uniform(-50, 50, (16, 3))
+    # each point precise along its own direction n_i (0.005 mm) and poor across it (0.1 mm)
+    errs_w, errs_u = [], []
+    for _ in range(20):
+        cov = []
+        dst = src @ T[:3, :3].T + T[:3, 3]
+        for i in range(len(src)):
+            n = rng.normal(size=3)
+            n /= np.linalg.norm(n)
+            C = 0.1**2 * (np.eye(3) - np.outer(n, n)) + 0.005**2 * np.outer(n, n)
+            dst[i] += rng.multivariate_normal(np.zeros(3), C)
+            cov.append(C)
+        fw = robust_rigid_fit(src, dst, cov=np.stack(cov))
+        errs_w.append(rotation_angle_deg(inv(T) @ fw["T"]))
+        errs_u.append(rotation_angle_deg(inv(T) @ umeyama(src, dst)))
+    assert np.median(errs_w) < 0.6 * np.median(errs_u), (np.median(errs_w), np.median(errs_u))
+    iso = np.broadcast_to(np.eye(3), (len(src), 3, 3))
+    assert np.allclose(weighted_rigid(src, dst, iso), umeyama(src, dst), atol=1e-9)
 
 
 def test_industrial_scanner_meets_every_goal(simulated) -> None:
