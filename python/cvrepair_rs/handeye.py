@@ -19,7 +19,10 @@ cancels, so it need not be known). We therefore
 4. reject partial (rim seen over less than ``min_rim_coverage_deg``), occluded (too few rim
    points) and spiky (rim residual or radius off) holes, saying which and why;
 5. match holes to CSV markers by RANSAC on rigid-distance consistency, then solve ``T_robot_table``
-   by Umeyama/Kabsch with iteratively reweighted (Huber) residuals and outlier rejection;
+   by generalised least squares (each marker weighted by the inverse of its hole centre's
+   posterior covariance, mapped into the robot frame, plus ``drill_error_mm``^2 per axis; equal
+   weights with ``weighted_fit=False``: Umeyama/Kabsch) with iteratively reweighted (Huber)
+   residuals and outlier rejection;
 6. report per-marker residuals, RMS, max and leave-one-out prediction errors.
 
 Lengths mm, angles rad (``_deg`` names in degrees).
