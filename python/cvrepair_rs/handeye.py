@@ -317,6 +317,11 @@ def _clusters(ij: np.ndarray) -> np.ndarray:
 RADIAL_STD_MM = 0.005
 
 
+#: Largest distance (mm) of the rim crossings' circle from the cavity centroid for it to seed
+#: the labels (else the centroid and the nominal radius do).
+ROUGH_CENTRE_TOL_MM = 1.5
+
+
 def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.ndarray | None = None) -> dict[str, Any]:
     """Find drilled holes in a reconstructed cloud (S0 frame; needs ``profile`` and ``index``
     provenance). ``rays`` (N, 3): unit direction of each point's laser ray toward the scanner, in
@@ -430,13 +435,20 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
                                "status": "ok", "reason": ""}
         # Rough centre and radius: the rim crossings' circle when there are enough of them (stage
         # 1), else the cavity's centroid; stage 2 below refines from every labelled sample.
+        centroid = np.array([sc, float(np.mean(rho[members] * np.sin(dphi[members])))])
+        cc = centroid
+        rr = p.hole_diameter_mm / 2 if p.hole_diameter_mm else 2.5
+        rms = math.nan
         if len(rim_a) >= p.min_rim_points:
-            cc, rr, res = _circle_fit(rim_a)
+            cc_fit, rr_fit, res = _circle_fit(rim_a)
             rms = float(np.sqrt(np.mean(res[np.abs(res) < 3 * max(np.median(np.abs(res)) * 1.4826, 0.05)] ** 2)))
-        else:
-            cc = np.array([sc, float(np.mean(rho[members] * np.sin(dphi[members])))])
-            rr = p.hole_diameter_mm / 2 if p.hole_diameter_mm else 2.5
-            rms = math.nan
+            # A circle through ~25 crossings, some of them spurious (mixed pixels, spikes), can
+            # lock onto a wrong arc (seed 0 of the paper cell: two centres 9-11 mm off, rim RMS
+            # 0.9 mm); the labels would then be taken far from the hole and it would be lost as
+            # "occluded". The cavity's own centroid is off by at most the shadowed part of its
+            # floor (< 1 mm), so a circle farther than ROUGH_CENTRE_TOL_MM from it is not used.
+            if np.all(np.isfinite(cc_fit)) and np.linalg.norm(cc_fit - centroid) <= ROUGH_CENTRE_TOL_MM:
+                cc, rr = cc_fit, rr_fit
         if not (0.3 < rr < 8.0):
             rr = p.hole_diameter_mm / 2 if p.hole_diameter_mm else 2.5
         rec.update(rim_rms_mm=rms, axial_mm=float(cc[0]))
@@ -503,12 +515,17 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
             # are one-sided (seed 12 of the paper cell: a centre 0.43 mm off with a posterior std
             # of 0.04 mm). Take them again about the posterior centre and the common radius.
             phc, cc0 = h_["_frame"]
-            if np.linalg.norm(mean - cc0) > 0.1 or abs(h_["_rough_radius"] - r_hole) > 0.1:
+            centre_labels, moved = cc0, np.linalg.norm(mean - cc0) > 0.1 or abs(h_["_rough_radius"] - r_hole) > 0.1
+            for _ in range(3):
+                if not moved:
+                    break
+                centre_labels = mean
                 h_["_inside"], h_["_outside"], n_shadow, n_entry = h_["_labels"](mean, r_hole)
                 h_["n_entry_labels"] = n_entry
                 if p.shadow_labels:
                     h_["n_shadow_labels"] = n_shadow
                 mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 1.2, 0.04)
+                moved = np.linalg.norm(mean - centre_labels) > 0.05
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.3, 0.015)
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.12, 0.004)
             phc, _ = h_["_frame"]
