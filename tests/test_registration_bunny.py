@@ -97,3 +97,22 @@ def test_scan_registers_to_the_other_scans(bunny, name):
     assert ang < ROT_TOL_DEG and tr < TRANS_TOL_M, f"{name}: {ang:.4f} deg, {tr * 1e3:.4f} mm"
     assert r.converged
     assert 0.5 < r.fitness <= 1.0
+
+
+def test_pairwise_90_degrees_apart_lands_on_the_objectives_optimum(bunny):
+    """bun000 to bun090 (41 % overlap) ends 0.19-0.28 mm from the published pose, and so does
+    Open3D's multi-scale point-to-plane ICP (0.23-0.31 mm, docs/registration.md): the pairwise
+    optimum itself lies there, since ICP started *at* the published pose moves to the same place.
+    What the ICP must do is find that optimum from a 5 deg / 5 % start."""
+    poses, scans, mesh = bunny
+    size = float(np.linalg.norm(mesh[0].max(0) - mesh[0].min(0)))
+    target = frames.apply(poses["bun090.ply"], scans["bun090.ply"])
+    src = scans["bun000.ply"]
+    at_published = register(src, target, poses["bun000.ply"].copy(), ICPParams())
+    ang0, tr0 = _pose_error(at_published.T_target_source, poses["bun000.ply"], src)
+    assert 0.00015 < tr0 < 0.0004, tr0  # measured 0.284 mm: the published pose is not the pairwise optimum
+    rng = np.random.default_rng(20)
+    for _ in range(2):
+        r = register(src, target, _perturbed(poses["bun000.ply"], size, rng), ICPParams())
+        ang, tr = _pose_error(r.T_target_source, at_published.T_target_source, src)
+        assert ang < 0.005 and tr < 0.00001, (ang, tr * 1e3)
