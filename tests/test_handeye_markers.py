@@ -229,3 +229,25 @@ def test_bad_marker_files_are_named(paper, tmp_path) -> None:
         handeye(scan, _write(tmp_path, "marker_id,x_mm,y_mm,z_mm,theta_rad\n0,0,0,0,0\n1,10,0,0,0\n2,20,0,0,0\n3,30,0,0,0\n"), cal)
     with pytest.raises(CalibrationError, match="no entry for the scan's mount"):
         handeye(scan, folder / "markers.csv", {"T_table_stage": np.eye(4), "mounts": {}})
+
+
+def test_fan_slopes_and_entry_labels(paper) -> None:
+    """The optional ray-entry labels: the fan of laser rays fitted from the scan itself matches
+    the simulated emitter (rays through (0, 0, standoff) in L, slope dx/dz = -x(z=0) / standoff)
+    and the detection with them still meets the goals (measured on seed 0: 0.056 deg, RMS 0.058
+    mm; off by default because over 16 seeds it is no better, docs/planning.md)."""
+    from cvrepair_rs.handeye import fan_slopes
+    from cvrepair_rs.sim import SimConfig
+
+    folder, scan, _ = paper
+    S = SimConfig.preset_config("paper").scanner.standoff_mm
+    slope, rms = fan_slopes(scan)
+    seen = np.isfinite(scan.z).any(axis=0)  # pixels that ever returned (the fan's outer ones never hit)
+    x, z = np.nanmedian(scan.x[:, seen], axis=0), np.nanmedian(scan.z[:, seen], axis=0)
+    expected = -(x / (1.0 - z / S)) / S
+    assert rms < 0.02 and seen.sum() > 100
+    assert np.max(np.abs(slope[seen] - expected)) < 0.05 * np.max(np.abs(expected)), np.max(np.abs(slope[seen] - expected))
+    res = handeye(scan, folder / "markers.csv", _truth_calibration(scan), params=HandEyeParams(entry_labels=True))
+    dt, dr = _errors(res, scan.truth["T_robot_table"])
+    assert sum(h["n_entry_labels"] for h in res["holes"]) > 100
+    assert res["rms_residual_mm"] <= 0.5 and dt <= 0.3 and dr <= 0.1, (res["rms_residual_mm"], dt, dr)
