@@ -544,18 +544,18 @@ fn union_fit_lanes(dx: &[[f64; LANES]; 2 * UNION_PER_SIDE], dz: &[[f64; LANES]; 
         }
     }
     let tol_depth = (UNION_FIT_K * p.noise_mm).max(p.floor_mm);
-    let mut out = [UNION_FAILED; LANES];
     let mut curv_a = [0.0f64; LANES];
     let mut m2_a = [0.0f64; LANES];
     let mut beta_a = [0.0f64; LANES];
     let mut tol_a = [0.0f64; LANES];
     let mut quad_ok = [false; LANES];
-    // per lane: Some(prediction) of the line / parabola branch, and whether the parabola's own
-    // residual check still has to pass
+    // per lane: the line's and the parabola's (residual, se, bias) and which of fit_side_k's
+    // branches applies; the parabola's own residual check runs for all lanes afterwards
     let mut line_pred = [(0.0f64, 0.0f64, 0.0f64); LANES];
     let mut line_fits = [false; LANES];
     let mut quad_pred_a = [(0.0f64, 0.0f64); LANES];
-    let mut stage = [0u8; LANES]; // 0: none, 1: line decided, 2: parabola candidate
+    let mut branch = [Branch::None; LANES];
+    let line_or_none = |fits: bool| if fits { Branch::Line } else { Branch::None };
     for l in 0..LANES {
         if l_max[l] <= 1e-18 {
             continue;
@@ -575,7 +575,7 @@ fn union_fit_lanes(dx: &[[f64; LANES]; 2 * UNION_PER_SIDE], dz: &[[f64; LANES]; 
         let srr = s4[l] - m2 * s2 - beta * s3[l];
         if srr <= 1e-18 * s2 * s2 {
             line_pred[l] = (line_residual, line_se, 0.0);
-            stage[l] = u8::from(line_fits[l]);
+            branch[l] = line_or_none(line_fits[l]);
             continue;
         }
         let curv = sw2[l] / srr;
@@ -585,12 +585,12 @@ fn union_fit_lanes(dx: &[[f64; LANES]; 2 * UNION_PER_SIDE], dz: &[[f64; LANES]; 
         let significant = curv.abs() > CURVATURE_T * se_c;
         if line_fits[l] && !significant {
             line_pred[l] = (line_residual, line_se, quad_pred.abs() / atx);
-            stage[l] = 1;
+            branch[l] = Branch::Line;
             continue;
         }
         line_pred[l] = (line_residual, line_se, 0.0);
         if p.min_radius_mm > 0.0 && (2.0 * curv).abs() > 1.0 / p.min_radius_mm + 2.0 * CURVATURE_T * se_c {
-            stage[l] = u8::from(line_fits[l]);
+            branch[l] = line_or_none(line_fits[l]);
             continue;
         }
         curv_a[l] = curv;
@@ -598,7 +598,7 @@ fn union_fit_lanes(dx: &[[f64; LANES]; 2 * UNION_PER_SIDE], dz: &[[f64; LANES]; 
         beta_a[l] = beta;
         let h = h_line + g * g / srr;
         quad_pred_a[l] = (depth_sign * (wq - quad_pred) / atx, (1.0 + h).sqrt());
-        stage[l] = 2;
+        branch[l] = Branch::Parabola;
         quad_ok[l] = true;
     }
     for k in 0..N {
@@ -610,16 +610,24 @@ fn union_fit_lanes(dx: &[[f64; LANES]; 2 * UNION_PER_SIDE], dz: &[[f64; LANES]; 
         }
     }
     let supports = |(residual, se, bias): (f64, f64, f64)| residual.abs() <= (p.k_sigma * p.noise_mm * se).max(p.floor_mm) + bias;
-    for l in 0..LANES {
-        let verdict = |f: (f64, f64, f64)| if supports(f) { UNION_KEEP } else { UNION_REMOVE };
-        out[l] = match stage[l] {
-            1 => verdict(line_pred[l]),
-            2 if quad_ok[l] => verdict((quad_pred_a[l].0, quad_pred_a[l].1, 0.0)),
-            2 if line_fits[l] => verdict(line_pred[l]),
-            _ => UNION_FAILED,
-        };
-    }
-    out
+    let verdict = |f: (f64, f64, f64)| if supports(f) { UNION_KEEP } else { UNION_REMOVE };
+    std::array::from_fn(|l| match branch[l] {
+        Branch::Line => verdict(line_pred[l]),
+        Branch::Parabola if quad_ok[l] => verdict((quad_pred_a[l].0, quad_pred_a[l].1, 0.0)),
+        // the parabola fails its own residual check: fit_side_k falls back to the line
+        Branch::Parabola if line_fits[l] => verdict(line_pred[l]),
+        _ => UNION_FAILED,
+    })
+}
+
+/// Which of [`fit_side_k`]'s results a lane of [`union_fit_lanes`] takes.
+#[derive(Clone, Copy)]
+enum Branch {
+    /// Not one smooth surface.
+    None,
+    Line,
+    /// The parabola, if its residual check passes (else the line, if that fits).
+    Parabola,
 }
 
 /// Verdicts of the two-sided fit for every valid point of a profile (`pts` relative to nothing,
