@@ -251,3 +251,29 @@ def test_fan_slopes_and_entry_labels(paper) -> None:
     dt, dr = _errors(res, scan.truth["T_robot_table"])
     assert sum(h["n_entry_labels"] for h in res["holes"]) > 100
     assert res["rms_residual_mm"] <= 0.5 and dt <= 0.3 and dr <= 0.1, (res["rms_residual_mm"], dt, dr)
+
+
+def test_bad_inputs_to_the_fits_are_named(paper) -> None:
+    """The weighted fit, the covariance argument and the ray-fan fit refuse malformed input
+    with an error naming it, never a NaN transform."""
+    import dataclasses
+
+    from cvrepair_rs.handeye import fan_slopes
+
+    rng = np.random.default_rng(1)
+    src = rng.uniform(-50, 50, (6, 3))
+    W = np.broadcast_to(np.eye(3), (6, 3, 3)).copy()
+    with pytest.raises(InputError, match="expected \\(n, 3\\), \\(n, 3\\), \\(n, 3, 3\\)"):
+        weighted_rigid(src, src[:5], W)
+    bad = src.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(InputError, match="at least 3 finite pairs"):
+        weighted_rigid(bad, src, W)
+    with pytest.raises(InputError, match="positive-definite"):
+        robust_rigid_fit(src, src, PARAMS, cov=np.zeros((6, 3, 3)))
+    with pytest.raises(InputError, match="one per point pair"):
+        robust_rigid_fit(src, src, PARAMS, cov=W[:4])
+    _, scan, _ = paper
+    empty = dataclasses.replace(scan, z=np.full_like(scan.z, np.nan))
+    with pytest.raises(CalibrationError, match="fan_slopes: 0 valid samples"):
+        fan_slopes(empty)

@@ -161,6 +161,13 @@ def weighted_rigid(src: np.ndarray, dst: np.ndarray, W: np.ndarray, T0: np.ndarr
     """Rigid ``dst ~ R src + t`` minimising ``sum_i r_i^T W_i r_i`` with ``r_i = R src_i + t -
     dst_i`` and per-point 3x3 information matrices ``W`` (n, 3, 3) (inverse covariances of the
     residuals): Gauss-Newton on a rotation vector about ``T0`` (default Umeyama). Returns 4x4."""
+    src, dst, W = (np.asarray(a, float) for a in (src, dst, W))
+    n = len(src)
+    if src.shape != (n, 3) or dst.shape != (n, 3) or W.shape != (n, 3, 3):
+        raise InputError(f"weighted_rigid: src {src.shape}, dst {dst.shape}, W {W.shape}; expected (n, 3), (n, 3), (n, 3, 3)")
+    if n < 3 or not (np.isfinite(src).all() and np.isfinite(dst).all() and np.isfinite(W).all()):
+        raise InputError(f"weighted_rigid: {n} point pairs, finite: {bool(np.isfinite(src).all() and np.isfinite(dst).all())}, "
+                         f"W finite: {bool(np.isfinite(W).all())}; expected at least 3 finite pairs and finite weights")
     T = umeyama(src, dst) if T0 is None else T0.copy()
     for _ in range(30):
         q = src @ T[:3, :3].T
@@ -192,7 +199,12 @@ def robust_rigid_fit(src: np.ndarray, dst: np.ndarray, params: HandEyeParams | N
     p = params or HandEyeParams()
     n = len(src)
     inl = np.ones(n, dtype=bool)
-    info = None if cov is None else np.linalg.inv(np.asarray(cov, float))
+    if cov is not None:
+        cov = np.asarray(cov, float)
+        if cov.shape != (len(src), 3, 3) or not np.isfinite(cov).all() or np.any(np.linalg.det(cov) <= 0):
+            raise InputError(f"robust_rigid_fit: cov has shape {cov.shape}; expected ({len(src)}, 3, 3) finite, "
+                             "positive-definite covariances, one per point pair")
+    info = None if cov is None else np.linalg.inv(cov)
     if info is not None:
         info = info / np.mean(np.trace(info, axis1=1, axis2=2)) * 3.0  # scale-free: only relative weights matter
     T = umeyama(src, dst)
@@ -580,6 +592,9 @@ def fan_slopes(scan: Any) -> tuple[np.ndarray, float]:
     i = np.broadcast_to(np.arange(x.shape[1], dtype=float), x.shape)
     ok = np.isfinite(x) & np.isfinite(z)
     xi, zi, ii = x[ok], z[ok], i[ok]
+    if len(xi) < 8 or np.ptp(ii) < 2 or np.ptp(zi) <= 0:
+        raise CalibrationError(f"fan_slopes: {len(xi)} valid samples over {int(np.ptp(ii)) + 1 if len(ii) else 0} pixels; "
+                               "expected samples at several pixels and depths to fit the laser's ray fan")
     A = np.stack([np.ones_like(ii), ii, zi, ii * zi], 1)
     w = np.ones(len(xi))
     sol = np.zeros(4)
