@@ -277,3 +277,42 @@ def test_bad_inputs_to_the_fits_are_named(paper) -> None:
     empty = dataclasses.replace(scan, z=np.full_like(scan.z, np.nan))
     with pytest.raises(CalibrationError, match="fan_slopes: 0 valid samples"):
         fan_slopes(empty)
+
+
+def _posterior_numpy(inside, outside, radius, guess, half, step, tau=0.03, eps=0.01):
+    """The posterior of ``handeye._centre_posterior`` by brute force over every label and
+    candidate (the implementation before it moved to Rust)."""
+    g = np.arange(-half, half + 1e-12, step)
+    CX, CY = np.meshgrid(guess[0] + g, guess[1] + g, indexing="ij")
+    C = np.stack([CX.ravel(), CY.ravel()], 1)
+    logp = np.zeros(len(C))
+    for pts, sign in ((inside, 1.0), (outside, -1.0)):
+        d = np.linalg.norm(C[:, None, :] - pts[None, :, :], axis=2)
+        margin = np.clip(sign * (radius - d) / tau, -50, 50)
+        logp += np.sum(np.log(eps + (1 - eps) / (1 + np.exp(-margin))), axis=1)
+    mx = logp.max()
+    w = np.exp(logp - mx)
+    mean = (w @ C) / w.sum()
+    dC = C - mean
+    return mean, (dC * w[:, None]).T @ dC / w.sum(), float(mx + np.log(w.sum() * step * step))
+
+
+def test_native_rim_posterior_matches_brute_force() -> None:
+    """Rust's posterior (pruned labels, parallel) against numpy over every label: the same mean,
+    covariance and evidence on a jittered lattice around a 2.5 mm hole, with mislabels."""
+    from cvrepair_rs.handeye import _centre_posterior
+
+    rng = np.random.default_rng(4)
+    pts = np.stack(np.meshgrid(np.arange(-4.5, 4.5, 0.3), np.arange(-4.5, 4.5, 0.2)), -1).reshape(-1, 2)
+    pts += rng.normal(0, 0.01, pts.shape)
+    d = np.linalg.norm(pts - [0.11, -0.05], axis=1)
+    ring = np.abs(d - 2.5) < 1.6
+    inside, outside = pts[ring & (d < 2.5)], pts[ring & (d >= 2.5)]
+    outside = np.vstack([outside, [[0.1, 0.0]]])  # a mislabelled sample
+    for radius, guess, half, step in ((2.5, (0.3, 0.2), 1.2, 0.04), (2.5, (0.12, -0.06), 0.3, 0.015), (2.2, (0.1, 0.0), 1.0, 0.1)):
+        m1, c1, e1 = _centre_posterior(inside, outside, radius, np.array(guess), half, step)
+        m0, c0, e0 = _posterior_numpy(inside, outside, radius, guess, half, step)
+        assert np.abs(m1 - m0).max() < 1e-9 and np.abs(c1 - c0).max() < 1e-9 and abs(e1 - e0) < 1e-6 * max(1.0, abs(e0))
+    # the true radius has the larger evidence on the same grid
+    right = _centre_posterior(inside, outside, 2.5, np.array((0.1, 0.0)), 1.0, 0.1)[2]
+    assert right > e1 + 10.0, (right, e1)

@@ -173,6 +173,14 @@ def fit_cylinder_joint(
     free, covariance (n, n) of the local parameters (docs/calibration.md), rms, sigma, n_points,
     n_inliers, iterations, profile_rms (M,)."""
 
+def hole_centre_posterior(
+    inside: npt.NDArray[np.float64], outside: npt.NDArray[np.float64], radius: float, guess: tuple[float, float],
+    half: float, step: float, tau: float = 0.03, eps: float = 0.01,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
+    """Posterior of a drilled hole's centre from inside (n, 2) / outside (m, 2) rim samples
+    (tangent-frame mm) over the grid guess +- half in steps of step: (mean (2,), cov (2, 2),
+    log evidence); labels soft with width tau (mm) and mislabel probability eps."""
+
 # --- registration: ICP, signed distance (owner: registration) ---
 
 class IcpCloudTarget:

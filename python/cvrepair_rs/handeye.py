@@ -39,6 +39,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from cvrepair_rs import _native
 from cvrepair_rs.errors import CalibrationError, InputError
 from cvrepair_rs.frames import Rx, check_transform, rotation_angle_deg
 
@@ -468,31 +469,39 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
         # obliquely, mixed pixels, carry no clean label). Inside labels only at the floor depth: a
         # mixed pixel straddling the rim reports a depth between surface and floor, and would
         # otherwise label a point outside the rim "inside".
-        def rim_labels(cc: np.ndarray, rr: float, near: np.ndarray = near, dphi: np.ndarray = dphi, phc: float = phc,
-                   floor: float = floor) -> tuple[np.ndarray, np.ndarray, int, int]:
+        # Everything below works on the samples near this cavity only (a dense scan has millions).
+        J = np.flatnonzero(near)
+        sJ, hJ, yJ = s[J], h[J], rho[J] * np.sin(dphi[J])
+        latJ = np.stack([sJ, yJ], 1)
+        latJ_in = latJ if p.hole_walls != "radial" else np.stack([sJ, r * np.sin(dphi[J])], 1)
+        profJ, pixJ = prof[J], pix[J]
+
+        def rim_labels(cc: np.ndarray, rr: float, phc: float = phc, floor: float = floor, J: np.ndarray = J,
+                       sJ: np.ndarray = sJ, hJ: np.ndarray = hJ, yJ: np.ndarray = yJ, latJ: np.ndarray = latJ,
+                       latJ_in: np.ndarray = latJ_in, profJ: np.ndarray = profJ,
+                       pixJ: np.ndarray = pixJ) -> tuple[np.ndarray, np.ndarray, int, int]:
             """Inside and outside labels within 1.6 mm of the rim circle (cc, rr), and how many of
             the inside ones are shadow and ray-entry labels."""
-            dist = np.hypot(s - cc[0], rho * np.sin(dphi) - cc[1])
-            win = near & (dist < rr + 1.8)
+            dist = np.hypot(sJ - cc[0], yJ - cc[1])
+            win = dist < rr + 1.8
             ring = win & (np.abs(dist - rr) < 1.6)
-            lat = np.stack([s, rho * np.sin(dphi)], 1)
-            lat_in = np.stack([s, (r if p.hole_walls == "radial" else rho) * np.sin(dphi)], 1)
-            is_floor = win & (np.abs(h - floor) < p.surface_tol_mm)
-            inside = lat_in[ring & is_floor]
+            is_floor = win & (np.abs(hJ - floor) < p.surface_tol_mm)
+            inside = latJ_in[ring & is_floor]
             entry = np.zeros((0, 2))
             if rays is not None and p.entry_labels:
-                k = np.flatnonzero(is_floor & np.isfinite(ent_s))
+                k = J[np.flatnonzero(is_floor & np.isfinite(ent_s[J]))]
                 dph = (ent_phi[k] - phc + math.pi) % (2 * math.pi) - math.pi
                 entry = np.stack([ent_s[k], r * np.sin(dph)], 1)
                 entry = entry[np.abs(np.hypot(entry[:, 0] - cc[0], entry[:, 1] - cc[1]) - rr) < 1.6]
                 inside = np.concatenate([inside, entry])
             shadow = np.zeros((0, 2))
+            surface = np.abs(hJ) < p.surface_tol_mm
             if p.shadow_labels:
-                shadow = _shadowed_rays(np.flatnonzero(win & (np.abs(h) < p.surface_tol_mm)), prof, pix, lat, skey, 2 * rr + 3.0)
+                shadow = _shadowed_rays(np.flatnonzero(win & surface), profJ, pixJ, latJ, skey, 2 * rr + 3.0)
                 if len(shadow):
                     shadow = shadow[np.abs(np.hypot(shadow[:, 0] - cc[0], shadow[:, 1] - cc[1]) - rr) < 1.6]
                     inside = np.concatenate([inside, shadow])
-            return _thin(inside), _thin(lat[ring & (np.abs(h) < p.surface_tol_mm)]), len(shadow), len(entry)
+            return _thin(inside), _thin(latJ[ring & surface]), len(shadow), len(entry)
 
         rec["_inside"], rec["_outside"], n_shadow, n_entry = rim_labels(cc, rr)
         rec["_labels"] = rim_labels
@@ -509,14 +518,25 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
         # Stage 2: the rim radius shared by all holes (one drill) by maximum evidence, then each
         # centre as the posterior mean given every classified sample.
         radii = np.arange(1.5, 4.0, 0.05) if p.hole_diameter_mm is None else np.array([p.hole_diameter_mm / 2])
-        evidence = np.zeros(len(radii))
-        for h_ in ok:
-            for k, rad in enumerate(radii):
-                evidence[k] += _centre_posterior(h_["_inside"], h_["_outside"], rad, h_["_frame"][1], 1.0, 0.1)[2]
-        r_hole = float(radii[int(np.argmax(evidence))])
-        if p.hole_diameter_mm is None and 0 < np.argmax(evidence) < len(radii) - 1:
-            k = int(np.argmax(evidence))
-            a, b, c = evidence[k - 1], evidence[k], evidence[k + 1]
+        cache: dict[int, float] = {}
+
+        def evidence(k: int) -> float:
+            if k not in cache:
+                cache[k] = sum(_centre_posterior(h_["_inside"], h_["_outside"], radii[k], h_["_frame"][1], 1.0, 0.1)[2]
+                               for h_ in ok)
+            return cache[k]
+
+        # The evidence is unimodal in the radius: every 5th radius, then a climb on the 0.05 mm
+        # grid from the best of them (a sixth of the evaluations of the whole grid, same maximum).
+        k = max(range(0, len(radii), 5), key=evidence) if len(radii) > 1 else 0
+        while True:
+            up = [j for j in (k - 1, k + 1) if 0 <= j < len(radii) and evidence(j) > evidence(k)]
+            if not up:
+                break
+            k = max(up, key=evidence)
+        r_hole = float(radii[k])
+        if p.hole_diameter_mm is None and 0 < k < len(radii) - 1:
+            a, b, c = evidence(k - 1), evidence(k), evidence(k + 1)
             den = a - 2 * b + c
             if den < 0:
                 r_hole += 0.05 * 0.5 * (a - c) / den
@@ -676,25 +696,13 @@ def _centre_posterior(inside: np.ndarray, outside: np.ndarray, radius: float, gu
     covariance and the log evidence (for choosing the radius). Samples are exact positions on a
     lattice, so this is the minimum-mean-square-error centre given the labels; a rim-crossing
     fit would place each crossing halfway between lattice points and inherit the shadowing's
-    one-sided gaps."""
-    g = np.arange(-half, half + 1e-12, step)
-    CX, CY = np.meshgrid(guess[0] + g, guess[1] + g, indexing="ij")
-    C = np.stack([CX.ravel(), CY.ravel()], 1)
-    logp = np.zeros(len(C))
-    for pts, sign in ((inside, 1.0), (outside, -1.0)):
-        if len(pts) == 0:
-            continue
-        for lo in range(0, len(C), 2048):  # bounded memory: 2048 candidate centres at a time
-            d = np.linalg.norm(C[lo:lo + 2048, None, :] - pts[None, :, :], axis=2)
-            margin = sign * (radius - d) / tau
-            logp[lo:lo + 2048] += np.sum(np.log(eps + (1 - eps) / (1 + np.exp(-np.clip(margin, -50, 50)))), axis=1)
-    mx = logp.max()
-    w = np.exp(logp - mx)
-    Z = w.sum()
-    mean = (w @ C) / Z
-    dC = C - mean
-    cov = (dC * w[:, None]).T @ dC / Z
-    return mean, cov, float(mx + math.log(Z * step * step))
+    one-sided gaps. Computed in Rust (``cvrepair::rim``, in parallel, with labels that cannot
+    change the posterior over the grid pruned exactly)."""
+    mean, cov, log_evidence = _native.hole_centre_posterior(
+        np.ascontiguousarray(np.asarray(inside, float).reshape(-1, 2)),
+        np.ascontiguousarray(np.asarray(outside, float).reshape(-1, 2)),
+        float(radius), (float(guess[0]), float(guess[1])), float(half), float(step), float(tau), float(eps))
+    return np.asarray(mean), np.asarray(cov), float(log_evidence)
 
 
 # ----------------------------------------------------------------------------------- matching

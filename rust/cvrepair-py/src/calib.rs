@@ -316,6 +316,38 @@ fn fit_cylinder_joint<'py>(
     Ok(d)
 }
 
+/// Posterior of a drilled hole's centre from `inside` (n, 2) and `outside` (m, 2) rim samples
+/// (tangent-frame mm, float64, C-contiguous), rim `radius`, candidate grid `guess` +- `half` in
+/// steps of `step`, label width `tau` and mislabel probability `eps` (mm; `cvrepair::rim`).
+/// Returns `(mean (2,), cov (2, 2), log_evidence)`.
+#[pyfunction]
+#[pyo3(signature = (inside, outside, radius, guess, half, step, tau=0.03, eps=0.01))]
+#[allow(clippy::too_many_arguments)]
+fn hole_centre_posterior<'py>(
+    py: Python<'py>,
+    inside: PyReadonlyArray2<'py, f64>,
+    outside: PyReadonlyArray2<'py, f64>,
+    radius: f64,
+    guess: (f64, f64),
+    half: f64,
+    step: f64,
+    tau: f64,
+    eps: f64,
+) -> PyResult<(Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray2<f64>>, f64)> {
+    fn pairs(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 2]>> {
+        if a.shape()[1] != 2 {
+            return Err(InputError::new_err(format!("{what}: shape {:?}; expected (n, 2) tangent-frame positions", a.shape())));
+        }
+        Ok(slice(a, what)?.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+    }
+    let (ins, outs) = (pairs(&inside, "inside")?, pairs(&outside, "outside")?);
+    let model = cvrepair::rim::RimModel { radius, tau, eps };
+    let grid = cvrepair::rim::CandidateGrid { guess: [guess.0, guess.1], half, step };
+    let post = run_detached(py, "hole_centre_posterior", || cvrepair::rim::centre_posterior(&ins, &outs, &model, &grid))?;
+    let cov = Array2::from_shape_fn((2, 2), |(r, c)| post.cov[r][c]);
+    Ok((post.mean.to_vec().into_pyarray(py), cov.into_pyarray(py), post.log_evidence))
+}
+
 /// Register this domain's functions on the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fit_circle, m)?)?;
@@ -324,5 +356,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fit_ellipses_batch, m)?)?;
     m.add_function(wrap_pyfunction!(circle_kcr_std, m)?)?;
     m.add_function(wrap_pyfunction!(fit_cylinder_joint, m)?)?;
+    m.add_function(wrap_pyfunction!(hole_centre_posterior, m)?)?;
     Ok(())
 }

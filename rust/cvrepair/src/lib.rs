@@ -17,6 +17,7 @@
 //! - [`sdf`]: signed distance of points to a triangle mesh.
 //! - [`toolpath`], [`collision`], [`feed`]: repair tool paths, collision checks, feed scheduling.
 //! - [`dexel`]: material removal on a cylindrical height field of a turned part.
+//! - [`rim`]: centre of a drilled hole from labelled samples around its rim (posterior mean).
 
 pub mod error;
 pub mod mesh;
@@ -32,5 +33,6 @@ pub mod toolpath;
 pub mod collision;
 pub mod feed;
 pub mod dexel;
+pub mod rim;
 
 pub use error::{Error, Result};
