@@ -330,6 +330,12 @@ def _clusters(ij: np.ndarray) -> np.ndarray:
 RADIAL_STD_MM = 0.005
 
 
+#: Labels of each kind per hole in the wide (+-1 mm) posterior stages and the radius evidence:
+#: they only place the fine stages' windows and pick one radius for all holes, so a dense
+#: scanner's thousands are thinned there (the fine stages use them all).
+COARSE_LABELS = 1500
+
+
 #: Largest distance (mm) of the rim crossings' circle from the cavity centroid for it to seed
 #: the labels (else the centroid and the nominal radius do).
 ROUGH_CENTRE_TOL_MM = 1.5
@@ -522,7 +528,8 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
 
         def evidence(k: int) -> float:
             if k not in cache:
-                cache[k] = sum(_centre_posterior(h_["_inside"], h_["_outside"], radii[k], h_["_frame"][1], 1.0, 0.1)[2]
+                cache[k] = sum(_centre_posterior(_thin(h_["_inside"], COARSE_LABELS), _thin(h_["_outside"], COARSE_LABELS),
+                                                 radii[k], h_["_frame"][1], 1.0, 0.1)[2]
                                for h_ in ok)
             return cache[k]
 
@@ -541,7 +548,8 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
             if den < 0:
                 r_hole += 0.05 * 0.5 * (a - c) / den
         for h_ in ok:
-            mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, h_["_frame"][1], 1.2, 0.04)
+            mean, cov, _ = _centre_posterior(_thin(h_["_inside"], COARSE_LABELS), _thin(h_["_outside"], COARSE_LABELS),
+                                             r_hole, h_["_frame"][1], 1.2, 0.04)
             # The labels were taken within 1.6 mm of the rough rim circle; where that circle is off
             # (a poor stage-1 rim fit) part of the real rim falls outside the band and the labels
             # are one-sided (seed 12 of the paper cell: a centre 0.43 mm off with a posterior std
@@ -556,7 +564,8 @@ def detect_holes(cloud: Any, params: HandEyeParams | None = None, *, rays: np.nd
                 h_["n_entry_labels"] = n_entry
                 if p.shadow_labels:
                     h_["n_shadow_labels"] = n_shadow
-                mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 1.2, 0.04)
+                mean, cov, _ = _centre_posterior(_thin(h_["_inside"], COARSE_LABELS), _thin(h_["_outside"], COARSE_LABELS),
+                                                 r_hole, mean, 1.2, 0.04)
                 moved = np.linalg.norm(mean - centre_labels) > 0.05
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.3, 0.015)
             mean, cov, _ = _centre_posterior(h_["_inside"], h_["_outside"], r_hole, mean, 0.12, 0.004)

@@ -54,6 +54,25 @@ fn log_factor(m: f64, tau: f64, eps: f64) -> f64 {
     (eps + (1.0 - eps) / (1.0 + (-z).exp())).ln()
 }
 
+/// [`log_factor`] without the transcendental functions where the sigmoid is saturated (most
+/// labels of a wide ring at most candidates): beyond `SATURATED` `tau` the factor is 1 or
+/// `eps` to within `e^-30 / eps` relative, far below the posterior's resolution. `ln_eps` =
+/// `eps.ln()`, only used when `eps > 0`.
+#[inline]
+fn log_factor_fast(m: f64, tau: f64, eps: f64, ln_eps: f64) -> f64 {
+    let z = m / tau;
+    if z > SATURATED {
+        0.0
+    } else if z < -SATURATED && eps > 0.0 {
+        ln_eps
+    } else {
+        log_factor(m, tau, eps)
+    }
+}
+
+/// Margins (in `tau`) beyond which [`log_factor_fast`] uses the saturated value.
+const SATURATED: f64 = 30.0;
+
 /// The label model of the module docs: rim `radius` (mm), transition width `tau` (mm) and
 /// mislabel probability `eps`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -109,11 +128,12 @@ pub fn centre_posterior(inside: &[[f64; 2]], outside: &[[f64; 2]], model: &RimMo
             }
         }
     }
+    let ln_eps = eps.ln();
     let logp: Vec<f64> = (0..n * n)
         .into_par_iter()
         .map(|c| {
             let (cx, cy) = (guess[0] + offsets[c / n], guess[1] + offsets[c % n]);
-            active.iter().map(|(p, sign)| log_factor(sign * (radius - (p[0] - cx).hypot(p[1] - cy)), tau, eps)).sum::<f64>()
+            active.iter().map(|(p, sign)| log_factor_fast(sign * (radius - (p[0] - cx).hypot(p[1] - cy)), tau, eps, ln_eps)).sum::<f64>()
         })
         .collect();
     let mx = logp.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
