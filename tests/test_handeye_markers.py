@@ -313,6 +313,10 @@ def test_native_rim_posterior_matches_brute_force() -> None:
         m1, c1, e1 = _centre_posterior(inside, outside, radius, np.array(guess), half, step)
         m0, c0, e0 = _posterior_numpy(inside, outside, radius, guess, half, step)
         assert np.abs(m1 - m0).max() < 1e-9 and np.abs(c1 - c0).max() < 1e-9 and abs(e1 - e0) < 1e-6 * max(1.0, abs(e0))
+    with pytest.raises(InputError, match="expected \\(n, 2\\)"):
+        _centre_posterior(np.zeros((4, 3)), outside, 2.5, np.zeros(2), 1.0, 0.1)
+    with pytest.raises(InputError, match="radius"):
+        _centre_posterior(inside, outside, -1.0, np.zeros(2), 1.0, 0.1)
     # the true radius has the larger evidence on the same grid
     right = _centre_posterior(inside, outside, 2.5, np.array((0.1, 0.0)), 1.0, 0.1)[2]
     assert right > e1 + 10.0, (right, e1)

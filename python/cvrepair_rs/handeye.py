@@ -707,10 +707,16 @@ def _centre_posterior(inside: np.ndarray, outside: np.ndarray, radius: float, gu
     fit would place each crossing halfway between lattice points and inherit the shadowing's
     one-sided gaps. Computed in Rust (``cvrepair::rim``, in parallel, with labels that cannot
     change the posterior over the grid pruned exactly)."""
+    labels = []
+    for name, a in (("inside", inside), ("outside", outside)):
+        a = np.asarray(a, float)
+        if a.size == 0:
+            a = a.reshape(0, 2)
+        if a.ndim != 2 or a.shape[1] != 2:
+            raise InputError(f"hole centre posterior: {name} labels have shape {a.shape}; expected (n, 2) tangent-frame mm")
+        labels.append(np.ascontiguousarray(a))
     mean, cov, log_evidence = _native.hole_centre_posterior(
-        np.ascontiguousarray(np.asarray(inside, float).reshape(-1, 2)),
-        np.ascontiguousarray(np.asarray(outside, float).reshape(-1, 2)),
-        float(radius), (float(guess[0]), float(guess[1])), float(half), float(step), float(tau), float(eps))
+        *labels, float(radius), (float(guess[0]), float(guess[1])), float(half), float(step), float(tau), float(eps))
     return np.asarray(mean), np.asarray(cov), float(log_evidence)
 
 
