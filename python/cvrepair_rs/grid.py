@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -155,6 +155,44 @@ def binned_median(grid: CylGrid, points_P: np.ndarray, values: np.ndarray) -> np
     return out.reshape(grid.n_phi, grid.n_x)
 
 
+def binned_trimmed_mean(grid: CylGrid, points_P: np.ndarray, values: np.ndarray, k_sigma: float = 3.5,
+                        with_stats: bool = False) -> Any:
+    """Mean of ``values`` per cell of a full-turn ``grid`` (part-frame points; NaN where no point
+    falls), (n_phi, n_x), leaving out the points more than ``k_sigma`` robust standard deviations
+    from their cell's median (spikes, mixed pixels). The scale is one for the whole cloud: the
+    normalised MAD of every point's offset from its cell's median, so a cell with few points is
+    trimmed by the same rule as the rest. With ``with_stats`` it returns ``(mean, count,
+    scatter)``: the points kept per cell and their pooled standard deviation about their cells'
+    means (same unit as ``values``; one degree of freedom per cell taken off, so it is not
+    shrunk by cells of a few points), from which a cell's standard error is
+    ``scatter / sqrt(count)``.
+
+    A median is the robust choice for *where* the surface is, but it is a biased estimate of the
+    *volume* under a skewed surface texture: across the scallops a cutter leaves (narrow cusps,
+    wide valleys) the median lies below the mean. Volumes (the loop's residual) come from this
+    mean."""
+    j, i, ok = grid.cells_of(points_P)
+    flat = (j * grid.n_x + i)[ok]
+    v = np.asarray(values, float)[ok]
+    n_cells = grid.n_phi * grid.n_x
+    if not flat.size:
+        empty = np.full((grid.n_phi, grid.n_x), np.nan)
+        return (empty, np.zeros((grid.n_phi, grid.n_x), np.int64), 0.0) if with_stats else empty
+    med = binned_median(grid, points_P, values).reshape(-1)
+    offset = v - med[flat]
+    scale = 1.4826 * float(np.median(np.abs(offset)))
+    keep = np.abs(offset) <= k_sigma * scale if scale > 0 else np.ones(offset.shape, bool)
+    total = np.bincount(flat[keep], weights=v[keep], minlength=n_cells)
+    count = np.bincount(flat[keep], minlength=n_cells)
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    out = mean.reshape(grid.n_phi, grid.n_x)
+    if not with_stats:
+        return out
+    sq = np.bincount(flat[keep], weights=(v[keep] - mean[flat[keep]]) ** 2, minlength=n_cells)
+    dof = int(keep.sum()) - int((count > 0).sum())
+    scatter = math.sqrt(float(sq.sum()) / dof) if dof > 0 else scale
+    return out, count.reshape(grid.n_phi, grid.n_x), scatter
+
 def neighbourhood(a: np.ndarray, reducer: Callable[..., np.ndarray], k: int = 1) -> np.ndarray:
     """Reduce each cell's (2k+1)^2 neighbourhood of a full-turn field (periodic in phi, clamped
     in x), NaN-aware."""
@@ -182,4 +220,4 @@ def fill_gaps(a: np.ndarray, max_rounds: int = 50) -> np.ndarray:
     return np.where(np.isnan(out), 0.0, out)
 
 
-__all__ = ["CylGrid", "HeightField", "binned_median", "neighbourhood", "fill_gaps"]
+__all__ = ["CylGrid", "HeightField", "binned_median", "binned_trimmed_mean", "neighbourhood", "fill_gaps"]

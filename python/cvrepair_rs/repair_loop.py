@@ -11,13 +11,15 @@ One iteration
    ``(phi, x)`` of the part frame: a per-cell median, smoothed over a 3 x 3 neighbourhood to
    beat the scanner noise, kept only inside the repair region (the first inspection's excess
    defects, dilated by the cutter radius) and above half the tolerance.
-2. **Stop?** When the largest measured excess in the region is within ``tolerance_mm``, or the
-   pass budget is spent.
+2. **Stop?** When the largest measured excess in the region is within ``tolerance_mm`` and the
+   measured residual volume over the region (per-cell trimmed means, with its standard error)
+   is within ``1 - min_removed_fraction`` of the first inspection's, or the pass budget is spent.
 3. **Plan.** The planner cuts the measured excess down to a target surface ``nominal + offset``
    (O.4). The first milling iteration keeps ``first_pass_offset_mm`` above the nominal surface:
    nothing is known yet about where the robot really cuts (eye-to-hand error, compliance), and
    a margin larger than that uncertainty means it cannot gouge. Later iterations aim at
-   ``nominal + finish_margin_mm``. Only the plan's first layer is milled before the next
+   ``nominal + finish_margin_mm``, or closer where that margin spread over the region would
+   hold more than half the volume the removal goal allows to remain. Only the plan's first layer is milled before the next
    rescan (layer by layer, as the paper mills), so every pass meets measured stock.
 4. **Predict.** The layer's passes, in 3 mm segments, are cut into the loop's own model of the
    measured stock: the predicted surface, the segment that shapes each cell last, and each
@@ -51,7 +53,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cvrepair_rs import _native
 from cvrepair_rs.errors import InputError
-from cvrepair_rs.grid import CylGrid, binned_median, fill_gaps
+from cvrepair_rs.grid import CylGrid, binned_median, binned_trimmed_mean, fill_gaps
 from cvrepair_rs.grid import neighbourhood as _neighbourhood
 
 
@@ -68,7 +70,7 @@ class LoopParams(BaseModel):
     measure_cell_mm: float = Field(1.5, gt=0, le=10, description="cell of the rescan's per-cell medians (a few scanner points each), mm")
     rescan_mesh_step_mm: float = Field(0.3, gt=0, le=5, description="pitch of the stock mesh the simulated scanner rescans, mm")
     first_pass_offset_mm: float = Field(0.5, ge=0, le=5, description="the first milling iteration stops this far above nominal (uncertainty margin), mm")
-    finish_margin_mm: float = Field(0.005, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, mm")
+    finish_margin_mm: float = Field(0.005, ge=0, le=1, description="later iterations aim this far above the nominal surface, never below it, or closer when that is needed to meet min_removed_fraction (the target then leaves at most half the goal's volume over the repair region), mm")
     coverage_tol_mm: float = Field(0.02, gt=0, le=1, description="the planner's coverage tolerance inside the loop (finer than a one-off plan's: the scallops it leaves are what stays of the defect), mm; the smaller of this and plan.coverage_tol_mm is used")
     compensation: bool = Field(True, description="correct each pass's depth by the under-cut model fitted on the rescans")
     compensation_gain: float = Field(1.0, gt=0, le=1, description="share of the predicted under-cut added to the command")
@@ -101,7 +103,9 @@ class MeasuredField:
     threshold_mm: float
     noise_mm: float  # estimated standard deviation of one smoothed cell
     bias_mm: float  # median deviation of the untouched surface around the region (removed)
-    residual_mm3: float  # signed volume of the smoothed deviation over the region, mm^3
+    residual_mm3: float  # signed volume above the CAD over the region, from per-cell trimmed means, mm^3
+    residual_std_mm3: float = 0.0  # its standard error from the points' scatter (cells and the ring's level), mm^3
+    region_area_mm2: float = 0.0  # area of the region on the surface, mm^2
 
     @property
     def max_excess_mm(self) -> float:
@@ -149,17 +153,39 @@ def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, re
     fi = np.clip((grid.x - coarse.x0) / coarse.dx, 0, coarse.n_x - 1)
     i0 = np.minimum(np.floor(fi).astype(int), coarse.n_x - 2)
     ti = (fi - i0)[None, :]
-    sm = ((1 - tj) * ((1 - ti) * smooth[j0][:, i0] + ti * smooth[j0][:, i0 + 1])
-          + tj * ((1 - ti) * smooth[j1][:, i0] + ti * smooth[j1][:, i0 + 1]))
-    if not smooth_cells:
-        src = med
-        sm = ((1 - tj) * ((1 - ti) * src[j0][:, i0] + ti * src[j0][:, i0 + 1])
-              + tj * ((1 - ti) * src[j1][:, i0] + ti * src[j1][:, i0 + 1]))
+
+    def onto_grid(src: np.ndarray) -> np.ndarray:
+        return ((1 - tj) * ((1 - ti) * src[j0][:, i0] + ti * src[j0][:, i0 + 1])
+                + tj * ((1 - ti) * src[j1][:, i0] + ti * src[j1][:, i0 + 1]))
+
+    sm = onto_grid(smooth if smooth_cells else med)
     thr = max(3.0 * noise, 0.1 * tolerance_mm)
     e = np.where(region, np.maximum(sm, 0.0), 0.0)
     cell_area = r_ref * grid.dphi * grid.dx
-    residual = float(np.where(region, sm, 0.0).sum() * cell_area)
-    return MeasuredField(np.where(e > thr, e, 0.0), sm, thr, noise, bias, residual)
+    # The residual volume from per-cell trimmed means, not medians: the volume under a
+    # scallop texture is its mean height (see binned_trimmed_mean), and the medians would
+    # under-read the last few per cent the loop's removal goal is judged on. The untouched
+    # ring's level is removed the same way as for the medians.
+    mean, count, scatter = binned_trimmed_mean(coarse, points_P, deviation_mm, with_stats=True)
+    mean = fill_gaps(mean)
+    mean = mean - (float(np.median(mean[ring])) if ring.any() else 0.0)
+    inside = np.where(region, onto_grid(mean), 0.0)
+    residual = float(inside.sum() * cell_area)
+    # Its standard error. The residual is linear in the coarse cells' means, sum_c w_c (m_c -
+    # level), with w_c the area each coarse cell carries into the region through the
+    # interpolation; a cell's mean has variance scatter^2 / n_c (an empty cell, filled from its
+    # neighbours, counts as one point), and the ring's level, the median of the ring's cell
+    # means, moves the whole region at once (variance pi/2 x their mean variance / cells).
+    region_area = float(region.sum() * cell_area)
+    weights = np.zeros(coarse.shape)
+    area = np.where(region, cell_area, 0.0)
+    for jc, wj in ((j0, 1 - tj), (j1, tj)):
+        for ic, wi in ((i0, 1 - ti), (i0 + 1, ti)):
+            np.add.at(weights, (jc[:, None], ic[None, :]), area * wj * wi)
+    var_cell = scatter**2 / np.maximum(count, 1)
+    var_level = (math.pi / 2) * float(var_cell[ring].mean()) / int(ring.sum()) if ring.any() else 0.0
+    residual_std = math.sqrt(float(np.sum(weights**2 * var_cell)) + float(weights.sum()) ** 2 * var_level)
+    return MeasuredField(np.where(e > thr, e, 0.0), sm, thr, noise, bias, residual, residual_std, region_area)
 
 
 def region_from_defects(grid: Grid, defects: list[dict[str, Any]], margin_mm: float, radius_mm: float) -> np.ndarray:
@@ -540,6 +566,7 @@ class IterationRecord:
     measurement_noise_mm: float | None = None  # std of one smoothed cell of the measured field
     measurement_threshold_mm: float | None = None
     measured_residual_mm3: float | None = None  # signed volume of the measured deviation over the region
+    measured_residual_std_mm3: float | None = None  # its standard error from the rescan's scatter
     measurement_bias_mm: float | None = None
     true_max_excess_mm: float | None = None
     true_max_gouge_mm: float | None = None
@@ -673,6 +700,7 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
     converged, reason = False, "pass budget spent"
     pts = dev = None
     initial_residual = 1e-9
+    finish = p.finish_margin_mm
     cutter_radius = 0.0
     for it in range(p.max_iterations + 1):
         t0 = time.perf_counter()
@@ -687,8 +715,17 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
         rec = IterationRecord(it, field_m.max_excess_mm, float((excess * area).sum()))
         rec.measurement_noise_mm, rec.measurement_threshold_mm = field_m.noise_mm, field_m.threshold_mm
         rec.measured_residual_mm3, rec.measurement_bias_mm = field_m.residual_mm3, field_m.bias_mm
+        rec.measured_residual_std_mm3 = field_m.residual_std_mm3
         if it == 0:
             initial_residual = max(field_m.residual_mm3, 1e-9)
+            # A target ``finish`` above the nominal surface leaves about finish x area of stock
+            # by design; it must stay well inside the removal goal, or meeting the goal would
+            # rest on the compensation overshooting the target (and on a rescan that cannot see
+            # a few micrometres over the whole region).
+            goal_mm3 = (1.0 - p.min_removed_fraction) * initial_residual
+            finish = p.finish_margin_mm
+            if field_m.region_area_mm2 > 0:
+                finish = min(finish, 0.5 * goal_mm3 / field_m.region_area_mm2)
         # Estimate the previous plan's under-cut against its prediction, segment by segment:
         # the rescanned minus predicted radius over the cells each segment shaped last, plus
         # the compensation that segment was given.
@@ -739,8 +776,9 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
         residual_ok = field_m.residual_mm3 <= (1.0 - p.min_removed_fraction) * initial_residual
         if rec.measured_max_excess_mm <= p.tolerance_mm and residual_ok and it > 0:
             converged, reason = True, (f"measured excess {rec.measured_max_excess_mm:.3f} mm <= tolerance {p.tolerance_mm} mm, "
-                                       f"residual {field_m.residual_mm3:.1f} mm^3 <= {100 * (1 - p.min_removed_fraction):.0f} % "
-                                       f"of the first inspection's {initial_residual:.1f} mm^3")
+                                       f"residual {field_m.residual_mm3:.1f} +- {field_m.residual_std_mm3:.1f} mm^3 <= "
+                                       f"{100 * (1 - p.min_removed_fraction):.0f} % of the first inspection's "
+                                       f"{initial_residual:.1f} mm^3")
             rec.wall_time_s = time.perf_counter() - t0
             break
         if rec.measured_max_excess_mm <= 0.5 * p.tolerance_mm and it == 0:
@@ -749,12 +787,12 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
         if it == p.max_iterations:
             rec.wall_time_s = time.perf_counter() - t0
             break
-        offset = p.first_pass_offset_mm if not samples else p.finish_margin_mm
+        offset = p.first_pass_offset_mm if not samples else finish
         rec.target_offset_mm = offset
         target_excess = np.maximum(excess - offset, 0.0)
         if not (target_excess > 0).any():
             # Within the offset but above tolerance: aim at the finishing margin directly.
-            offset = p.finish_margin_mm
+            offset = finish
             rec.target_offset_mm = offset
             target_excess = np.maximum(excess - offset, 0.0)
         if not (target_excess > 0).any():
@@ -765,9 +803,12 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
         outcome = planner(grid, nom + offset, target_excess)
         if not outcome.passes:
             within = rec.measured_max_excess_mm <= p.tolerance_mm
-            converged = within
-            reason = ("the planner found nothing more to cut" + (f"; measured excess {rec.measured_max_excess_mm:.3f} mm is within "
-                      f"the tolerance, residual {field_m.residual_mm3:.1f} mm^3" if within else ""))
+            converged = within and residual_ok
+            reason = (f"the planner found nothing more to cut; measured excess {rec.measured_max_excess_mm:.3f} mm "
+                      f"({'within' if within else 'above'} the tolerance {p.tolerance_mm} mm), residual "
+                      f"{field_m.residual_mm3:.1f} +- {field_m.residual_std_mm3:.1f} mm^3 "
+                      f"({'within' if residual_ok else 'above'} {100 * (1 - p.min_removed_fraction):.0f} % of the first "
+                      f"inspection's {initial_residual:.1f} mm^3)")
             rec.wall_time_s = time.perf_counter() - t0
             break
         cutter_radius = float(outcome.cutter.radius_mm)

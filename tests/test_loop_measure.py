@@ -1,0 +1,91 @@
+"""The loop's measurement of what is left: the residual volume over the repair region and its
+standard error, on synthetic rescans of a cylinder whose excess is known exactly.
+
+The residual decides when the loop stops (``min_removed_fraction``), so it must be unbiased for
+the volume under a scallop texture (where a per-cell median reads low) and its standard error
+must describe its real scatter over rescans (else the stop is a coin toss the loop does not
+report)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cvrepair_rs import repair_loop as rl
+from cvrepair_rs.grid import binned_median, binned_trimmed_mean
+
+RADIUS = 25.0
+X0, X1 = 0.0, 60.0
+
+
+def _points(rng: np.random.Generator, pitch_mm: float) -> np.ndarray:
+    """Points of a cylinder (part frame, axis x) on a jittered lattice of about ``pitch_mm``."""
+    n_phi = int(2 * math.pi * RADIUS / pitch_mm)
+    n_x = int((X1 - X0) / pitch_mm)
+    phi = (np.arange(n_phi)[:, None] + rng.uniform(-0.5, 0.5, (n_phi, n_x))) * (2 * math.pi / n_phi)
+    x = X0 + (np.arange(n_x)[None, :] + rng.uniform(-0.5, 0.5, (n_phi, n_x))) * pitch_mm
+    phi, x = phi.ravel(), x.ravel()
+    return np.column_stack([x, RADIUS * np.cos(phi), RADIUS * np.sin(phi)])
+
+
+def _scallops(points_P: np.ndarray, period_mm: float, height_mm: float) -> np.ndarray:
+    """A cutter's scallop texture along x: parabolic valleys meeting in sharp cusps of
+    ``height_mm``; its mean height is ``height_mm / 3``, its median ``height_mm / 4``."""
+    u = np.mod(points_P[:, 0], period_mm) / period_mm - 0.5
+    return height_mm * (2 * u) ** 2
+
+
+def test_trimmed_mean_reads_the_volume_of_a_scallop_texture_and_drops_spikes() -> None:
+    rng = np.random.default_rng(3)
+    pts = _points(rng, 0.1)
+    h = 0.03
+    dev = _scallops(pts, 1.0, h) + rng.normal(0.0, 0.005, len(pts))
+    spikes = rng.random(len(pts)) < 0.01
+    dev[spikes] += rng.choice([-1.0, 1.0], spikes.sum()) * 2.0
+    grid = rl.Grid.covering(X0, X1, RADIUS, 3.0)
+    mean = binned_trimmed_mean(grid, pts, dev)
+    med = binned_median(grid, pts, dev)
+    # A 3 mm cell holds whole scallop periods: the mean height is h / 3 = 0.010 mm.
+    assert abs(np.nanmean(mean) - h / 3) < 4e-4, np.nanmean(mean)
+    # The median of the same points reads the texture's median, h / 4 (0.0075 mm): 25 % low.
+    assert abs(np.nanmean(med) - h / 4) < 1e-3, np.nanmean(med)
+    # An untrimmed mean is thrown by the spikes (2 mm, 1 % of points, signs at random).
+    j, i, ok = grid.cells_of(pts)
+    flat = j * grid.n_x + i
+    raw = np.bincount(flat, dev, grid.n_phi * grid.n_x) / np.maximum(np.bincount(flat, minlength=grid.n_phi * grid.n_x), 1)
+    assert np.std(raw) > 5 * np.std(mean)
+
+
+def _bump(points_P: np.ndarray, x_c: float, phi_c: float, sigma_mm: float, height_mm: float) -> np.ndarray:
+    phi = np.arctan2(points_P[:, 2], points_P[:, 1])
+    arc = RADIUS * np.angle(np.exp(1j * (phi - phi_c)))
+    return height_mm * np.exp(-((points_P[:, 0] - x_c) ** 2 + arc**2) / (2 * sigma_mm**2))
+
+
+def test_residual_is_unbiased_and_its_standard_error_matches_its_scatter() -> None:
+    grid = rl.Grid.covering(X0, X1, RADIUS, 0.5)
+    phi_c, x_c = 1.0, 30.0
+    arc = RADIUS * np.angle(np.exp(1j * (grid.phi[:, None] - phi_c)))
+    region = (np.abs(grid.x[None, :] - x_c) < 12.0) & (np.abs(arc) < 12.0)
+    sigma_b, h_b = 3.0, 0.02
+    # The bump's volume to first order (its height is 1e-3 of the radius): 2 pi s^2 h.
+    true_mm3 = 2 * math.pi * sigma_b**2 * h_b
+    noise = 0.06  # the demo cell's point scatter about the stock
+    residuals, stds = [], []
+    for seed in range(24):
+        rng = np.random.default_rng(100 + seed)
+        pts = _points(rng, 0.4)
+        offset = 0.002 * rng.standard_normal()  # a registration offset of the whole cloud
+        dev = _bump(pts, x_c, phi_c, sigma_b, h_b) + offset + rng.normal(0.0, noise, len(pts))
+        field = rl.measure_field(grid, pts, dev, region, 1.5, 0.1)
+        residuals.append(field.residual_mm3)
+        stds.append(field.residual_std_mm3)
+    residuals, stds = np.array(residuals), np.array(stds)
+    scatter = float(np.std(residuals, ddof=1))
+    reported = float(np.sqrt(np.mean(stds**2)))
+    # Unbiased: the mean over 24 rescans within 3 standard errors of that mean.
+    assert abs(residuals.mean() - true_mm3) < 3 * reported / math.sqrt(len(residuals)), (residuals.mean(), true_mm3, reported)
+    # Honest: the reported standard error is the real scatter (24 draws: the ratio's own
+    # spread is ~15 %, so 0.7-1.4 only fails a std that misses or double counts a term).
+    assert 0.7 < scatter / reported < 1.4, (scatter, reported)
