@@ -89,3 +89,27 @@ def test_residual_is_unbiased_and_its_standard_error_matches_its_scatter() -> No
     # Honest: the reported standard error is the real scatter (24 draws: the ratio's own
     # spread is ~15 %, so 0.7-1.4 only fails a std that misses or double counts a term).
     assert 0.7 < scatter / reported < 1.4, (scatter, reported)
+
+
+def test_a_rolled_planning_grid_measures_the_same_residual() -> None:
+    """The loop rolls its planning grid so the region never straddles the seam; the ring of
+    untouched surface the level is taken from must follow the region round, not stay where
+    the rows would be on the unrolled grid."""
+    rng = np.random.default_rng(7)
+    pts = _points(rng, 0.4)
+    phi_c, x_c = 1.0, 30.0
+    dev = _bump(pts, x_c, phi_c, 3.0, 0.02) + rng.normal(0.0, 0.06, len(pts))
+    # A level that differs round the part (a registration tilt): a ring taken anywhere but
+    # about the region reads another level.
+    dev += 0.01 * np.cos(np.arctan2(pts[:, 2], pts[:, 1]) - phi_c)
+    grid0 = rl.Grid.covering(X0, X1, RADIUS, 0.5)
+    arc = RADIUS * np.angle(np.exp(1j * (grid0.phi[:, None] - phi_c)))
+    region0 = (np.abs(grid0.x[None, :] - x_c) < 12.0) & (np.abs(arc) < 12.0)
+    f0 = rl.measure_field(grid0, pts, dev, region0, 1.5, 0.1)
+    shift = grid0.n_phi // 3
+    f1 = rl.measure_field(grid0.rolled(shift), pts, dev, np.roll(region0, -shift, axis=0), 1.5, 0.1)
+    assert abs(f1.bias_mm - f0.bias_mm) < 1e-9, (f0.bias_mm, f1.bias_mm)
+    assert abs(f1.residual_mm3 - f0.residual_mm3) < 1e-6 * max(1.0, abs(f0.residual_mm3)), (f0.residual_mm3, f1.residual_mm3)
+    assert abs(f1.residual_std_mm3 - f0.residual_std_mm3) < 1e-9
+    # And the level was the local one: the bump's volume is read, not the tilt's.
+    assert abs(f0.residual_mm3 - 2 * math.pi * 9 * 0.02) < 3 * f0.residual_std_mm3

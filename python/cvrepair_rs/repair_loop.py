@@ -136,7 +136,7 @@ def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, re
     coarse = Grid.covering(grid.x0, x1, r_ref, cell_mm)
     med = fill_gaps(binned_median(coarse, points_P, deviation_mm))
     # The region on the coarse grid (nearest planning cell), and a ring of untouched surface.
-    jj = np.rint(coarse.phi / grid.dphi).astype(int) % grid.n_phi
+    jj = np.rint((coarse.phi - grid.phi0) / grid.dphi).astype(int) % grid.n_phi
     ii = np.clip(np.rint((coarse.x - grid.x0) / grid.dx).astype(int), 0, grid.n_x - 1)
     creg = region[np.ix_(jj, ii)]
     ring = _dilate(creg, 4) & ~_dilate(creg, 1)
