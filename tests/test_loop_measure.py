@@ -12,8 +12,10 @@ import math
 
 import numpy as np
 
+from cvrepair_rs import _native
 from cvrepair_rs import repair_loop as rl
-from cvrepair_rs.grid import binned_median, binned_trimmed_mean
+
+from loop_reference import fit_undercut_reference, measure_field_reference
 
 RADIUS = 25.0
 X0, X1 = 0.0, 60.0
@@ -44,8 +46,8 @@ def test_trimmed_mean_reads_the_volume_of_a_scallop_texture_and_drops_spikes() -
     spikes = rng.random(len(pts)) < 0.01
     dev[spikes] += rng.choice([-1.0, 1.0], spikes.sum()) * 2.0
     grid = rl.Grid.covering(X0, X1, RADIUS, 3.0)
-    mean = binned_trimmed_mean(grid, pts, dev)
-    med = binned_median(grid, pts, dev)
+    stats = _native.binned_cell_stats(grid.as_native(), pts, dev)
+    mean, med = stats["mean"], stats["median"]
     # A 3 mm cell holds whole scallop periods: the mean height is h / 3 = 0.010 mm.
     assert abs(np.nanmean(mean) - h / 3) < 4e-4, np.nanmean(mean)
     # The median of the same points reads the texture's median, h / 4 (0.0075 mm): 25 % low.
@@ -113,3 +115,45 @@ def test_a_rolled_planning_grid_measures_the_same_residual() -> None:
     assert abs(f1.residual_std_mm3 - f0.residual_std_mm3) < 1e-9
     # And the level was the local one: the bump's volume is read, not the tilt's.
     assert abs(f0.residual_mm3 - 2 * math.pi * 9 * 0.02) < 3 * f0.residual_std_mm3
+
+
+def test_native_measurement_equals_the_numpy_reference() -> None:
+    """``cvrepair::repair_loop::measure`` against the NumPy reference (tests/loop_reference.py)
+    on a rescan with a bump, a tilt, spikes, a gap and a rolled grid: the same field to 1e-12 mm
+    and the same figures to 1e-9 relative (summation order is all that differs)."""
+    rng = np.random.default_rng(11)
+    pts = _points(rng, 0.4)
+    keep = ~((pts[:, 0] > 40) & (pts[:, 0] < 44) & (pts[:, 1] > 0))  # a gap the filling must bridge
+    pts = pts[keep]
+    dev = _bump(pts, 30.0, 1.0, 3.0, 0.2) + rng.normal(0.0, 0.03, len(pts))
+    dev += 0.004 * np.cos(np.arctan2(pts[:, 2], pts[:, 1]))
+    spikes = rng.random(len(pts)) < 0.005
+    dev[spikes] += 1.5
+    grid = rl.Grid.covering(X0, X1, RADIUS, 0.5).rolled(57)
+    arc = RADIUS * np.angle(np.exp(1j * (grid.phi[:, None] - 1.0)))
+    region = (np.abs(grid.x[None, :] - 30.0) < 10.0) & (np.abs(arc) < 10.0)
+    for smooth in (True, False):
+        got = rl.measure_field(grid, pts, dev, region, 1.5, 0.1, smooth_cells=smooth)
+        ref = measure_field_reference(grid, pts, dev, region, 1.5, 0.1, smooth_cells=smooth)
+        np.testing.assert_allclose(got.smoothed, ref.smoothed, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got.excess, ref.excess, rtol=0, atol=1e-12)
+        for name in ("threshold_mm", "noise_mm", "bias_mm", "residual_mm3", "residual_std_mm3", "region_area_mm2"):
+            a, b = getattr(got, name), getattr(ref, name)
+            assert abs(a - b) <= 1e-9 * max(1.0, abs(b)), (name, a, b)
+        assert got.max_excess_mm > 0.1  # the bump is seen
+
+
+def test_native_undercut_fit_equals_the_numpy_reference() -> None:
+    rng = np.random.default_rng(5)
+    A = rng.uniform(0.2, 3.0, 60)
+    x = rng.uniform(10.0, 70.0, 60)
+    u = 0.02 + 0.0003 * (x - 40.0) + 0.04 * A + rng.normal(0.0, 0.004, 60)
+    u[[3, 17]] += 0.3  # outliers the Huber weights must hold off
+    n = rng.integers(8, 60, 60)
+    samples = [(float(a), float(xx), float(uu), int(nn)) for a, xx, uu, nn in zip(A, x, u, n)]
+    for drift in (True, False):
+        got, ref = rl.fit_undercut(samples, drift=drift), fit_undercut_reference(samples, drift=drift)
+        for name in ("b_mm", "g_per_mm", "c_mm_per_mm2", "x_ref_mm", "rms_mm"):
+            assert abs(getattr(got, name) - getattr(ref, name)) < 1e-10, (name, getattr(got, name), getattr(ref, name))
+        assert got.n_samples == ref.n_samples and got.x_span_mm == ref.x_span_mm
+    assert abs(rl.fit_undercut(samples).c_mm_per_mm2 - 0.04) < 0.003

@@ -529,3 +529,20 @@ def predict_cut(x_min_mm: float, x_max_mm: float, radii: npt.NDArray[np.float64]
                 max_lift_mm: float = ...) -> dict[str, Any]:
     """The repair loop's predicted cut (part frame, mm): radii_after, owner, depth (n_theta, n_x);
     per segment segment_pass, chip_mm2, segment_x_mm, lift_mm, segment_start/end/axis; point_chip_mm2."""
+
+def loop_measure_field(grid: tuple[float, float, int, float, float, int], points: npt.NDArray[np.float64],
+                       deviation_mm: npt.NDArray[np.float64], region: npt.NDArray[np.bool_], cell_mm: float = ...,
+                       tolerance_mm: float = ..., smooth_cells: bool = ...) -> dict[str, Any]:
+    """The repair loop's measured field of a rescan on a full-turn planning grid (part frame, mm):
+    excess_mm, smoothed_mm (n_phi, n_x); threshold_mm, noise_mm, bias_mm, residual_mm3,
+    residual_std_mm3, region_area_mm2."""
+
+def binned_cell_stats(grid: tuple[float, float, int, float, float, int], points: npt.NDArray[np.float64],
+                      values: npt.NDArray[np.float64], k_sigma: float = ...) -> dict[str, Any]:
+    """Per-cell median, trimmed mean, count (n_phi, n_x) and the pooled scatter of values at
+    part-frame points on a full-turn grid."""
+
+def fit_undercut(samples: npt.NDArray[np.float64], min_spread_mm2: float = ..., min_spread_x_mm: float = ...,
+                 drift: bool = ...) -> dict[str, Any]:
+    """Robust fit of u = b + g (x - x_ref) + c A to (M, 4) samples (chip mm^2, x mm, under-cut mm,
+    points): b_mm, g_per_mm, c_mm_per_mm2, x_ref_mm, n_samples, rms_mm, x_span_mm."""

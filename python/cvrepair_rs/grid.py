@@ -12,9 +12,7 @@ field, the repair loop's fields and the dexel stock (``_native.Stock.grid``) use
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
-from typing import Any, Callable
 
 import numpy as np
 
@@ -137,87 +135,4 @@ class HeightField:
         return self.grid.x
 
 
-def binned_median(grid: CylGrid, points_P: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Median of ``values`` per cell of a full-turn ``grid`` (part-frame points, NaN where no
-    point falls), (n_phi, n_x)."""
-    j, i, ok = grid.cells_of(points_P)
-    flat = (j * grid.n_x + i)[ok]
-    v = values[ok]
-    out = np.full(grid.n_phi * grid.n_x, np.nan)
-    if flat.size:
-        order = np.lexsort((v, flat))
-        flat, v = flat[order], v[order]
-        starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
-        counts = np.diff(np.r_[starts, flat.size])
-        lo = v[starts + (counts - 1) // 2]
-        hi = v[starts + counts // 2]
-        out[flat[starts]] = 0.5 * (lo + hi)
-    return out.reshape(grid.n_phi, grid.n_x)
-
-
-def binned_trimmed_mean(grid: CylGrid, points_P: np.ndarray, values: np.ndarray, k_sigma: float = 3.5,
-                        with_stats: bool = False) -> Any:
-    """Mean of ``values`` per cell of a full-turn ``grid`` (part-frame points; NaN where no point
-    falls), (n_phi, n_x), leaving out the points more than ``k_sigma`` robust standard deviations
-    from their cell's median (spikes, mixed pixels). The scale is one for the whole cloud: the
-    normalised MAD of every point's offset from its cell's median, so a cell with few points is
-    trimmed by the same rule as the rest. With ``with_stats`` it returns ``(mean, count,
-    scatter)``: the points kept per cell and their pooled standard deviation about their cells'
-    means (same unit as ``values``; one degree of freedom per cell taken off, so it is not
-    shrunk by cells of a few points), from which a cell's standard error is
-    ``scatter / sqrt(count)``.
-
-    A median is the robust choice for *where* the surface is, but it is a biased estimate of the
-    *volume* under a skewed surface texture: across the scallops a cutter leaves (narrow cusps,
-    wide valleys) the median lies below the mean. Volumes (the loop's residual) come from this
-    mean."""
-    j, i, ok = grid.cells_of(points_P)
-    flat = (j * grid.n_x + i)[ok]
-    v = np.asarray(values, float)[ok]
-    n_cells = grid.n_phi * grid.n_x
-    if not flat.size:
-        empty = np.full((grid.n_phi, grid.n_x), np.nan)
-        return (empty, np.zeros((grid.n_phi, grid.n_x), np.int64), 0.0) if with_stats else empty
-    med = binned_median(grid, points_P, values).reshape(-1)
-    offset = v - med[flat]
-    scale = 1.4826 * float(np.median(np.abs(offset)))
-    keep = np.abs(offset) <= k_sigma * scale if scale > 0 else np.ones(offset.shape, bool)
-    total = np.bincount(flat[keep], weights=v[keep], minlength=n_cells)
-    count = np.bincount(flat[keep], minlength=n_cells)
-    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
-    out = mean.reshape(grid.n_phi, grid.n_x)
-    if not with_stats:
-        return out
-    sq = np.bincount(flat[keep], weights=(v[keep] - mean[flat[keep]]) ** 2, minlength=n_cells)
-    dof = int(keep.sum()) - int((count > 0).sum())
-    scatter = math.sqrt(float(sq.sum()) / dof) if dof > 0 else scale
-    return out, count.reshape(grid.n_phi, grid.n_x), scatter
-
-def neighbourhood(a: np.ndarray, reducer: Callable[..., np.ndarray], k: int = 1) -> np.ndarray:
-    """Reduce each cell's (2k+1)^2 neighbourhood of a full-turn field (periodic in phi, clamped
-    in x), NaN-aware."""
-    stack = []
-    pad = np.pad(a, ((0, 0), (k, k)), mode="edge")
-    for dj in range(-k, k + 1):
-        rolled = np.roll(pad, dj, axis=0)
-        for di in range(2 * k + 1):
-            stack.append(rolled[:, di:di + a.shape[1]])
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return reducer(np.stack(stack), axis=0)
-
-
-def fill_gaps(a: np.ndarray, max_rounds: int = 50) -> np.ndarray:
-    """Fill NaN cells of a full-turn field with the median of their filled neighbours, round by
-    round (0 where nothing is left to fill from)."""
-    out = a.copy()
-    for _ in range(max_rounds):
-        holes = np.isnan(out)
-        if not holes.any():
-            return out
-        grown = neighbourhood(out, np.nanmedian)
-        out = np.where(holes, grown, out)
-    return np.where(np.isnan(out), 0.0, out)
-
-
-__all__ = ["CylGrid", "HeightField", "binned_median", "binned_trimmed_mean", "neighbourhood", "fill_gaps"]
+__all__ = ["CylGrid", "HeightField"]

@@ -53,8 +53,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cvrepair_rs import _native
 from cvrepair_rs.errors import InputError
-from cvrepair_rs.grid import CylGrid, binned_median, binned_trimmed_mean, fill_gaps
-from cvrepair_rs.grid import neighbourhood as _neighbourhood
+from cvrepair_rs.grid import CylGrid
 
 
 class LoopParams(BaseModel):
@@ -112,16 +111,11 @@ class MeasuredField:
         return float(self.excess.max()) if self.excess.size else 0.0
 
 
-def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
-    out = mask.copy()
-    for _ in range(k):
-        out = _neighbourhood(out.astype(float), np.max) > 0
-    return out
-
-
 def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
                   cell_mm: float, tolerance_mm: float, smooth_cells: bool = True) -> MeasuredField:
-    """Excess above nominal (mm) on ``grid`` from a measured cloud.
+    """Excess above nominal (mm) on the full-turn planning ``grid`` from a rescan: ``points_P``
+    (N, 3) part frame mm, ``deviation_mm`` (N,) their signed distance from the CAD (+ outward),
+    ``region`` (n_phi, n_x) the repair region on ``grid``.
 
     Per-cell medians on a coarser measurement grid of ``cell_mm`` (several scanner points per
     cell), gaps filled from neighbours, minus the median of the untouched surface in a ring
@@ -130,62 +124,18 @@ def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, re
     below a threshold of three times the smoothed cells' noise (estimated from the medians'
     scatter about the smoothed field), and at least a tenth of the tolerance. With
     ``smooth_cells`` False the medians themselves are interpolated (sharper, noisier: the loop's
-    model of the stock for predicting chips)."""
-    x1 = grid.x0 + grid.dx * (grid.n_x - 1)
-    r_ref = float(np.median(np.hypot(points_P[:, 1], points_P[:, 2]))) if len(points_P) else 1.0
-    coarse = Grid.covering(grid.x0, x1, r_ref, cell_mm)
-    med = fill_gaps(binned_median(coarse, points_P, deviation_mm))
-    # The region on the coarse grid (nearest planning cell), and a ring of untouched surface.
-    jj = np.rint((coarse.phi - grid.phi0) / grid.dphi).astype(int) % grid.n_phi
-    ii = np.clip(np.rint((coarse.x - grid.x0) / grid.dx).astype(int), 0, grid.n_x - 1)
-    creg = region[np.ix_(jj, ii)]
-    ring = _dilate(creg, 4) & ~_dilate(creg, 1)
-    bias = float(np.median(med[ring])) if ring.any() else 0.0
-    med = med - bias
-    smooth = _neighbourhood(med, np.nanmean)
-    resid = med - smooth
-    noise = float(1.4826 * np.median(np.abs(resid - np.median(resid)))) / 3.0
-    # Bilinear interpolation from the coarse grid onto the planning grid (periodic in phi).
-    fj = grid.phi / coarse.dphi
-    j0 = np.floor(fj).astype(int) % coarse.n_phi
-    j1 = (j0 + 1) % coarse.n_phi
-    tj = (fj - np.floor(fj))[:, None]
-    fi = np.clip((grid.x - coarse.x0) / coarse.dx, 0, coarse.n_x - 1)
-    i0 = np.minimum(np.floor(fi).astype(int), coarse.n_x - 2)
-    ti = (fi - i0)[None, :]
+    model of the stock for predicting chips). The residual volume and its standard error come
+    from per-cell trimmed means (a median reads low under a scallop texture). The work is
+    ``cvrepair::repair_loop::measure`` (its module docs give the error model)."""
+    from cvrepair_rs import _native
 
-    def onto_grid(src: np.ndarray) -> np.ndarray:
-        return ((1 - tj) * ((1 - ti) * src[j0][:, i0] + ti * src[j0][:, i0 + 1])
-                + tj * ((1 - ti) * src[j1][:, i0] + ti * src[j1][:, i0 + 1]))
-
-    sm = onto_grid(smooth if smooth_cells else med)
-    thr = max(3.0 * noise, 0.1 * tolerance_mm)
-    e = np.where(region, np.maximum(sm, 0.0), 0.0)
-    cell_area = r_ref * grid.dphi * grid.dx
-    # The residual volume from per-cell trimmed means, not medians: the volume under a
-    # scallop texture is its mean height (see binned_trimmed_mean), and the medians would
-    # under-read the last few per cent the loop's removal goal is judged on. The untouched
-    # ring's level is removed the same way as for the medians.
-    mean, count, scatter = binned_trimmed_mean(coarse, points_P, deviation_mm, with_stats=True)
-    mean = fill_gaps(mean)
-    mean = mean - (float(np.median(mean[ring])) if ring.any() else 0.0)
-    inside = np.where(region, onto_grid(mean), 0.0)
-    residual = float(inside.sum() * cell_area)
-    # Its standard error. The residual is linear in the coarse cells' means, sum_c w_c (m_c -
-    # level), with w_c the area each coarse cell carries into the region through the
-    # interpolation; a cell's mean has variance scatter^2 / n_c (an empty cell, filled from its
-    # neighbours, counts as one point), and the ring's level, the median of the ring's cell
-    # means, moves the whole region at once (variance pi/2 x their mean variance / cells).
-    region_area = float(region.sum() * cell_area)
-    weights = np.zeros(coarse.shape)
-    area = np.where(region, cell_area, 0.0)
-    for jc, wj in ((j0, 1 - tj), (j1, tj)):
-        for ic, wi in ((i0, 1 - ti), (i0 + 1, ti)):
-            np.add.at(weights, (jc[:, None], ic[None, :]), area * wj * wi)
-    var_cell = scatter**2 / np.maximum(count, 1)
-    var_level = (math.pi / 2) * float(var_cell[ring].mean()) / int(ring.sum()) if ring.any() else 0.0
-    residual_std = math.sqrt(float(np.sum(weights**2 * var_cell)) + float(weights.sum()) ** 2 * var_level)
-    return MeasuredField(np.where(e > thr, e, 0.0), sm, thr, noise, bias, residual, residual_std, region_area)
+    d = _native.loop_measure_field(grid.as_native(), np.ascontiguousarray(points_P, dtype=np.float64),
+                                   np.ascontiguousarray(deviation_mm, dtype=np.float64),
+                                   np.ascontiguousarray(region, dtype=bool), float(cell_mm), float(tolerance_mm),
+                                   bool(smooth_cells))
+    return MeasuredField(d["excess_mm"], d["smoothed_mm"], float(d["threshold_mm"]), float(d["noise_mm"]),
+                         float(d["bias_mm"]), float(d["residual_mm3"]), float(d["residual_std_mm3"]),
+                         float(d["region_area_mm2"]))
 
 
 def region_from_defects(grid: Grid, defects: list[dict[str, Any]], margin_mm: float, radius_mm: float) -> np.ndarray:
@@ -383,50 +333,18 @@ class UndercutModel:
 
 def fit_undercut(samples: list[tuple[float, float, float, int]], min_spread_mm2: float = 0.5,
                  min_spread_x_mm: float = 10.0, drift: bool = True) -> UndercutModel:
-    """Robust weighted least squares of ``u = b + g (x - x_ref) + c A`` over (A, x, u, n_points)
-    samples: weights sqrt(n), Huber reweighting; ``c`` (``g``) is held at 0 when the chips (the
-    positions) spread too little to tell it apart from ``b``; ``c`` is never negative (a robot
-    does not cut deeper for a bigger chip)."""
+    """Robust weighted least squares of ``u = b + g (x - x_ref) + c A`` over (A mm^2, x mm,
+    u mm, n_points) samples: weights sqrt(n), Huber reweighting; ``c`` (``g``) is held at 0 when
+    the chips (the positions) spread too little to tell it apart from ``b``; ``c`` is never
+    negative (a robot does not cut deeper for a bigger chip). The fit is
+    ``cvrepair::repair_loop::undercut``."""
     if not samples:
         return UndercutModel()
-    A = np.array([s[0] for s in samples])
-    x = np.array([s[1] for s in samples])
-    u = np.array([s[2] for s in samples])
-    w = np.sqrt(np.array([s[3] for s in samples], dtype=float))
-    x_ref = float(np.average(x, weights=w))
-    use_c = float(np.ptp(A)) >= min_spread_mm2 and len(samples) >= 4
-    use_g = drift and float(np.ptp(x)) >= min_spread_x_mm and len(samples) >= 4
+    from cvrepair_rs import _native
 
-    def solve(with_c: bool) -> tuple[np.ndarray, list[str]]:
-        cols, names = [np.ones_like(A)], ["b"]
-        if use_g:
-            cols.append(x - x_ref)
-            names.append("g")
-        if with_c:
-            cols.append(A)
-            names.append("c")
-        X = np.stack(cols, axis=1)
-        ww = w.copy()
-        coef = np.zeros(X.shape[1])
-        for _ in range(4):
-            sw = np.sqrt(ww)
-            coef, *_ = np.linalg.lstsq(X * sw[:, None], u * sw, rcond=None)
-            res = u - X @ coef
-            k = 1.5 * (1.4826 * np.median(np.abs(res)) + 1e-6)
-            ww = w * np.where(np.abs(res) <= k, 1.0, k / np.maximum(np.abs(res), 1e-12))
-        return coef, names
-
-    coef, names = solve(use_c)
-    vals = dict(zip(names, coef))
-    if vals.get("c", 0.0) < 0.0:
-        coef, names = solve(False)
-        vals = dict(zip(names, coef))
-    m = UndercutModel(float(vals["b"]), float(vals.get("g", 0.0)), float(vals.get("c", 0.0)), x_ref, len(samples),
-                      x_span_mm=(float(x.min()), float(x.max())))
-    res = u - m.predict(A, x)
-    m.rms_mm = float(np.sqrt(np.average(res**2, weights=w)))
-    return m
-
+    d = _native.fit_undercut(np.asarray(samples, dtype=np.float64).reshape(-1, 4), min_spread_mm2, min_spread_x_mm, drift)
+    return UndercutModel(float(d["b_mm"]), float(d["g_per_mm"]), float(d["c_mm_per_mm2"]), float(d["x_ref_mm"]),
+                         int(d["n_samples"]), float(d["rms_mm"]), (float(d["x_span_mm"][0]), float(d["x_span_mm"][1])))
 
 # ----------------------------------------------------------------------------- prediction
 
@@ -888,5 +806,5 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
 
 __all__ = ["LoopParams", "Grid", "StockTruth", "LoopPass", "PlanOutcome", "UndercutModel", "Prediction",
            "IterationRecord", "LoopResult", "run_loop", "predict_cut", "fit_undercut", "measure_field", "MeasuredField",
-           "binned_median", "fill_gaps", "region_from_defects", "LoopGeometry", "loop_geometry"]
+           "region_from_defects", "LoopGeometry", "loop_geometry"]
 

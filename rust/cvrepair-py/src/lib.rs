@@ -20,6 +20,7 @@ mod axial_datum;
 mod identify;
 mod handeye;
 mod loop_support;
+mod repair_loop;
 
 /// Limit the size of the global rayon pool (call before any parallel work). Batch workers use
 /// this so process-level and thread-level parallelism never oversubscribe the cores.
@@ -56,5 +57,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     identify::register(m)?;
     handeye::register(m)?;
     loop_support::register(m)?;
+    repair_loop::register(m)?;
     Ok(())
 }

@@ -27,6 +27,8 @@
 //! - [`plan`]: the plan stage: height field from defect points, layered path, checks, feed,
 //!   robot frame, G-code and TCP CSV.
 //! - [`cut_prediction`]: the repair loop's predicted cut of a planned layer (segment owners).
+//! - [`repair_loop`]: the loop's measurement of a rescan (excess, residual volume and its
+//!   standard error) and its robust fit of the robot's under-cut.
 //! - [`scan_mesh`]: a ray-casting-only mesh for surfaces rescanned once (the machined stock).
 //! - [`rim`]: centre of a drilled hole from labelled samples around its rim (posterior mean).
 //! - [`axial_datum`]: a scan's position along a turned part's axis from a sloped feature (chamfer, flank).
@@ -61,6 +63,7 @@ pub mod feed;
 pub mod dexel;
 pub mod plan;
 pub mod cut_prediction;
+pub mod repair_loop;
 pub mod scan_mesh;
 pub mod rim;
 pub mod axial_datum;
