@@ -42,6 +42,25 @@ def test_loop_removes_the_defect_without_gouging(demo_run) -> None:
     assert he["rotation_uncertainty_deg"] > 0
 
 
+def test_loop_says_whether_its_rescan_confirms_the_removal_goal(demo_run) -> None:
+    """The stop follows the measured residual; whether that residual, with two of its standard
+    errors, is inside the volume the removal goal allows is said in the result and the reason."""
+    loop = demo_run.summary["loop"]
+    its = loop["iterations"]
+    goal = loop["removal_goal_mm3"]
+    assert goal == pytest.approx(0.01 * its[0]["measured_residual_mm3"], rel=1e-9)
+    last = its[-1]
+    confirmed = last["measured_residual_mm3"] + 2 * last["measured_residual_std_mm3"] <= goal
+    assert loop["removal_goal_confirmed"] is confirmed
+    assert ("cannot confirm the removal goal" in loop["reason"]) is (not confirmed), loop["reason"]
+    # The measured residual is within three of its standard errors of the truth at every
+    # iteration after the first cut (the first inspection's lump is steep-sided; the signed
+    # distance along the normal reads its flanks a few per cent low).
+    for it in its[1:]:
+        err = it["measured_residual_mm3"] - it["true_remaining_excess_mm3"]
+        assert abs(err) < 3 * it["measured_residual_std_mm3"] + 0.06 * it["true_remaining_excess_mm3"], it
+
+
 def test_handeye_rotation_uncertainty_takes_the_larger_bound() -> None:
     """The loop's hand-eye allowance: the covariance's 3-std bound when it is the larger, the
     leave-one-out bound (loo_max / RMS lever of the markers) otherwise."""

@@ -512,11 +512,17 @@ class LoopResult:
     pass_records: list[Any] = field(default_factory=list)
     first_passes: list[LoopPass] = field(default_factory=list)
     samples: list[tuple[float, float, float, int, int]] = field(default_factory=list)  # (A, x, u, n, iteration)
+    #: Whether the last rescan confirms the removal goal: its residual plus two standard errors
+    #: within the volume ``min_removed_fraction`` lets remain (None: the loop did not get there).
+    removal_goal_confirmed: bool | None = None
+    removal_goal_mm3: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
             "converged": self.converged,
             "reason": self.reason,
+            "removal_goal_mm3": self.removal_goal_mm3,
+            "removal_goal_confirmed": self.removal_goal_confirmed,
             "iterations": [it.to_json() for it in self.iterations],
             "undercut_model": {"b_mm": self.undercut.b_mm, "g_per_mm": self.undercut.g_per_mm,
                                "c_mm_per_mm2": self.undercut.c_mm_per_mm2, "x_ref_mm": self.undercut.x_ref_mm,
@@ -692,11 +698,17 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
                 setattr(rec, k, v)
         records.append(rec)
         residual_ok = field_m.residual_mm3 <= (1.0 - p.min_removed_fraction) * initial_residual
+        goal_confirmed = field_m.residual_mm3 + 2.0 * field_m.residual_std_mm3 <= (1.0 - p.min_removed_fraction) * initial_residual
         if rec.measured_max_excess_mm <= p.tolerance_mm and residual_ok and it > 0:
             converged, reason = True, (f"measured excess {rec.measured_max_excess_mm:.3f} mm <= tolerance {p.tolerance_mm} mm, "
                                        f"residual {field_m.residual_mm3:.1f} +- {field_m.residual_std_mm3:.1f} mm^3 <= "
                                        f"{100 * (1 - p.min_removed_fraction):.0f} % of the first inspection's "
                                        f"{initial_residual:.1f} mm^3")
+            if not goal_confirmed:
+                # Said, not hidden: the stop follows the measured residual, but this rescan's
+                # scatter cannot tell the goal's volume from none.
+                reason += (f"; this rescan cannot confirm the removal goal: the residual's 2-std uncertainty "
+                           f"{2 * field_m.residual_std_mm3:.1f} mm^3 is not inside the {goal_mm3:.1f} mm^3 it allows")
             rec.wall_time_s = time.perf_counter() - t0
             break
         if rec.measured_max_excess_mm <= 0.5 * p.tolerance_mm and it == 0:
@@ -800,8 +812,10 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
         if not first_passes:
             first_passes = list(passes)
         rec.wall_time_s = time.perf_counter() - t0
+    confirmed = goal_confirmed if records and records[-1].iteration > 0 else None
     return LoopResult(records, converged, reason, model, prediction, pts, dev, all_pass_records, first_passes,
-                      [(*smp, it_of) for smp, it_of in zip(samples, sample_iter)])
+                      [(*smp, it_of) for smp, it_of in zip(samples, sample_iter)], confirmed,
+                      (1.0 - p.min_removed_fraction) * initial_residual if records else None)
 
 
 __all__ = ["LoopParams", "Grid", "StockTruth", "LoopPass", "PlanOutcome", "UndercutModel", "Prediction",
