@@ -8,8 +8,10 @@ import math
 
 import numpy as np
 
+from cvrepair_rs.grid import HeightField
 
-def remaining_after(tp, hf: HeightFieldInput, kind: str, rc: float, step: float = 0.2) -> np.ndarray:
+
+def remaining_after(tp, hf: HeightField, kind: str, rc: float, step: float = 0.2) -> np.ndarray:
     """Independent sweep (numpy) of the exported part-frame path over the height field."""
     top = hf.nominal_radius_mm + hf.excess_mm
     PH, X = np.meshgrid(hf.phis(), hf.xs(), indexing="ij")

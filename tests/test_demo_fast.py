@@ -1,7 +1,7 @@
 """The demo's fast paths give the answers of their reference paths (issue 13).
 
 - the simulated robot's air-move skip (``mill.execute(skip_air=True)``) against cutting every
-  segment through ``HeightField.engagement`` (``skip_air=False``): the same stock to the bit
+  segment through ``Stock.engagement`` (``skip_air=False``): the same stock to the bit
   and the same per-segment records to 1e-9;
 - the air test itself is sound: it never calls a segment clear that ``engagement`` finds
   cutting;
@@ -23,15 +23,15 @@ from cvrepair_rs import mill as mill_mod
 from cvrepair_rs import repair_loop as rl
 
 
-def _bumped_stock(pitch_mm: float = 0.2) -> _native.HeightField:
-    """A 25 mm pipe over x in [-30, 30] mm with a 3 mm high elliptical lump at theta = pi/2."""
+def _bumped_stock(pitch_mm: float = 0.2) -> _native.Stock:
+    """A 25 mm pipe over x in [-30, 30] mm with a 3 mm high elliptical lump at phi = pi/2."""
     n_t = int(math.ceil(2 * math.pi * 29.0 / pitch_mm))
     n_x = int(round(60.0 / pitch_mm)) + 1
     th = np.arange(n_t) * 2 * math.pi / n_t
     x = np.linspace(-30.0, 30.0, n_x)
     u = (25.0 * (th[:, None] - math.pi / 2) / 9.0) ** 2 + (x[None, :] / 11.0) ** 2
     radii = 25.0 + 3.0 * np.sqrt(np.clip(1.0 - u, 0.0, None))
-    return _native.HeightField.from_radii(-30.0, 30.0, radii)
+    return _native.Stock.from_radii(-30.0, 30.0, radii)
 
 
 def _passes(depth_over_nominal: float, tilt_deg: float) -> list[mill_mod.RobotPass]:
@@ -94,7 +94,7 @@ def test_the_air_test_never_clears_a_segment_that_cuts() -> None:
             s = np.array([rng.uniform(-20, 20), 0.0, 0.0]) + r * radial
             e = s + np.array([rng.uniform(-2, 2), rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5)])
             eng = stock.engagement(s, e, axis, cutter, 0.02)
-            is_clear = mill_mod._clear_of_stock(s, e, axis, cutter, bm, stock.n_theta, stock.x_range[0], stock.dx, 2e-3)
+            is_clear = mill_mod._clear_of_stock(s, e, axis, cutter, bm, stock.n_phi, stock.x_range[0], stock.dx, 2e-3)
             if eng["rays_cut"]:
                 cut += 1
                 assert not is_clear, (kind, s, e, axis, eng)
@@ -179,7 +179,7 @@ def test_signed_distance_of_a_sparse_cloud_on_a_fine_cad_is_exact() -> None:
     th = np.arange(n_t) * 2 * math.pi / n_t
     x = np.linspace(-40.0, 40.0, n_x)
     radii = np.full((n_t, n_x), 25.0)
-    v, f = _native.HeightField.from_radii(-40.0, 40.0, radii).to_mesh(1, 1)
+    v, f = _native.Stock.from_radii(-40.0, 40.0, radii).to_mesh(1, 1)
     mesh = _native.Mesh(v, f)
     assert mesh.is_oriented and mesh.num_triangles > 250_000
     rng = np.random.default_rng(5)

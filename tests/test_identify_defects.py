@@ -54,8 +54,8 @@ def test_defect_matches_truth(results, case):
     lo, hi = np.asarray(d["bbox_min_mm"]), np.asarray(d["bbox_max_mm"])
     assert np.all(lo <= d["centroid_mm"]) and np.all(d["centroid_mm"] <= hi)
     assert d["n_points"] == insp.defect_points[0].shape[0] > 100
-    t0, t1 = d["theta_range_rad"]
-    assert 0 < t1 - t0 < 1.5, "a compact defect spans a short arc, also across theta = 0"
+    t0, t1 = d["phi_range_rad"]
+    assert 0 < t1 - t0 < 1.5, "a compact defect spans a short arc, also across phi = 0"
     # the defect's points carry the defect's sign
     dev = insp.cloud.scalars["deviation"][insp.defect_points[0]]
     assert np.mean(dev) * (1 if kind == "excess" else -1) > 0.1

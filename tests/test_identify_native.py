@@ -78,8 +78,8 @@ def test_native_stage_equals_the_previous_python_path(lump):
     moved = insp.registration["T_part_priorpart"] @ np.linalg.inv(reg.T_target_source)
     assert np.linalg.norm(moved[:3, 3]) < 1e-3 and np.abs(moved[:3, :3] - np.eye(3)).max() < 1e-5
     # the deviation grid the planner reads
-    assert insp.grid.label.shape == grid.label.shape and insp.grid.count.dtype == np.int32
-    assert (insp.grid.label > 0).sum() == pytest.approx((grid.label > 0).sum(), rel=0.02)
+    assert insp.deviation_map.label.shape == grid.label.shape and insp.deviation_map.count.dtype == np.int32
+    assert (insp.deviation_map.label > 0).sum() == pytest.approx((grid.label > 0).sum(), rel=0.02)
     # and against the simulator's truth
     truth_v = float(np.asarray(scan.truth["defect_volume_mm3"])[0])
     truth_c = np.asarray(scan.truth["defect_centroid_P"])[0]

@@ -18,7 +18,8 @@ from PIL import Image
 
 from cvrepair_rs import identify as ident
 from cvrepair_rs import io
-from cvrepair_rs.identify import DeviationGrid, Inspection
+from cvrepair_rs.grid import CylGrid
+from cvrepair_rs.identify import DeviationMap, Inspection
 from cvrepair_rs.reconstruct import Cloud
 
 _PLY_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
@@ -129,20 +130,19 @@ def test_block_colours_equal_the_whole_cloud_lookup():
         assert np.array_equal(fast, _deviation_colours_reference(dev, limit))
 
 
-def _synthetic_inspection(n_theta=360, n_x=400, seed=4) -> Inspection:
-    """A 25 mm pipe, 200 mm long, with one 1.5 mm excess bump at x = 80 mm, theta = 60 deg."""
+def _synthetic_inspection(n_phi=360, n_x=400, seed=4) -> Inspection:
+    """A 25 mm pipe, 200 mm long, with one 1.5 mm excess bump at x = 80 mm, phi = 60 deg."""
     rng = np.random.default_rng(seed)
     r0, height, sigma_mm = 25.0, 1.5, 4.0
     th_c, x_c = np.radians(60.0), 80.0
-    theta = (np.arange(n_theta) + 0.5) * 2 * np.pi / n_theta
-    x = (np.arange(n_x) + 0.5) * 200.0 / n_x
-    TH, X = np.meshgrid(theta, x, indexing="ij")
+    cells = CylGrid.of_cells(n_phi, 0.0, 200.0 / n_x, n_x)
+    TH, X = np.meshgrid(cells.phi, cells.x, indexing="ij")
     arc = r0 * ((TH - th_c + np.pi) % (2 * np.pi) - np.pi)
     bump = height * np.exp(-0.5 * ((X - x_c) ** 2 + arc**2) / sigma_mm**2)
     smoothed = bump + rng.normal(0.0, 0.004, bump.shape)
     label = (bump > 0.05).astype(np.int32)
-    grid = DeviationGrid(theta_rad=theta, x_mm=x, count=np.full(bump.shape, 4, np.int32), deviation_mm=smoothed.copy(),
-                         smoothed_mm=smoothed, radius_mm=np.full(bump.shape, r0), label=label, covered=np.ones(bump.shape, bool))
+    grid = DeviationMap(cells, count=np.full(bump.shape, 4, np.int32), deviation_mm=smoothed.copy(),
+                        smoothed_mm=smoothed, radius_mm=np.full(bump.shape, r0), label=label, covered=np.ones(bump.shape, bool))
     n = 60_000
     pth, px = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 200.0, n)
     parc = r0 * ((pth - th_c + np.pi) % (2 * np.pi) - np.pi)
@@ -157,7 +157,7 @@ def _synthetic_inspection(n_theta=360, n_x=400, seed=4) -> Inspection:
               "centroid_mm": peak, "peak_mm": peak, "bbox_min_mm": pts[members].min(axis=0).tolist(),
               "bbox_max_mm": pts[members].max(axis=0).tolist(), "point_cloud": "defect_01.ply"}
     thresholds = {"map_sigma_mm": 0.004, "noise_sigma_mm": 0.004, "seed_threshold_mm": 0.02, "min_area_mm2": 2.0}
-    return Inspection(defects=[defect], cloud=cloud, registration={}, thresholds=thresholds, grid=grid,
+    return Inspection(defects=[defect], cloud=cloud, registration={}, thresholds=thresholds, deviation_map=grid,
                       defect_points=[members])
 
 
@@ -217,7 +217,7 @@ def test_write_holds_the_reference_files(tmp_path):
                          comment="frame part\nunits mm\ndefect 1 (excess)")
     assert (tmp_path / "out" / "defect_01.ply").read_bytes() == (tmp_path / "ref_defect.ply").read_bytes()
     with np.load(tmp_path / "out" / "deviation_grid.npz") as z:
-        assert np.array_equal(z["smoothed_mm"], insp.grid.smoothed_mm) and np.array_equal(z["label"], insp.grid.label)
+        assert np.array_equal(z["smoothed_mm"], insp.deviation_map.smoothed_mm) and np.array_equal(z["label"], insp.deviation_map.label)
     assert not list((tmp_path / "out").glob(".*"))  # no temporary file left behind
 
 

@@ -36,7 +36,7 @@ def _assert_same(a, b, same_arrays: bool = True) -> None:
     np.testing.assert_allclose(a.registration["T_stage_part0"], b.registration["T_stage_part0"], atol=1e-12)
     assert a.registration["iterations"] == b.registration["iterations"]
     np.testing.assert_allclose(a.cloud.scalars["deviation"], b.cloud.scalars["deviation"], atol=1e-9)
-    np.testing.assert_array_equal(a.grid.label, b.grid.label)
+    np.testing.assert_array_equal(a.deviation_map.label, b.deviation_map.label)
     assert [s["centroid_mm"][0] for s in a.suppressed] == pytest.approx([s["centroid_mm"][0] for s in b.suppressed])
     assert a.thresholds["seed_threshold_mm"] == pytest.approx(b.thresholds["seed_threshold_mm"], rel=1e-9)
     # the content hash is of the arrays: a trimesh with merged vertices hashes otherwise

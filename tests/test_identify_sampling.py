@@ -45,7 +45,7 @@ def _segment(pts, sd, cell_mm, params=None):
 def test_grid_cell_follows_the_coarse_sampling_axis():
     pts, prof, idx, sta, _ = _scan()
     s = scan_sampling(pts, prof, idx, sta)
-    assert s["step_theta_mm"] == pytest.approx(ARC_STEP, rel=0.03)
+    assert s["step_phi_mm"] == pytest.approx(ARC_STEP, rel=0.03)
     # the x extent of one lattice cell: the 1 mm step plus the profiles' offset along x
     assert s["step_x_mm"] == pytest.approx(X_STEP + 0.05 * np.median(np.abs(np.diff(np.sin(np.arange(400))))), rel=0.01)
     assert s["step_profile_mm"] == pytest.approx(ARC_STEP, rel=0.1)
@@ -53,7 +53,7 @@ def test_grid_cell_follows_the_coarse_sampling_axis():
     # nearest-neighbour spacing is the fine axis' 0.17 mm: 2 x that would be a 0.34 mm cell
     assert grid_cell_from_sampling(ARC_STEP, s) == s["step_x_mm"]
     # an isotropic scan keeps twice its spacing
-    assert grid_cell_from_sampling(0.44, {"step_theta_mm": 0.44, "step_x_mm": 0.44}) == pytest.approx(0.88)
+    assert grid_cell_from_sampling(0.44, {"step_phi_mm": 0.44, "step_x_mm": 0.44}) == pytest.approx(0.88)
 
 
 def test_volume_on_an_anisotropic_scan_with_the_grid_from_sampling():

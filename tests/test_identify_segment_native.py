@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from cvrepair_rs import _native
+from cvrepair_rs.grid import CylGrid
 from cvrepair_rs.identify import (IdentifyParams, _cell_heights, _components, _dilate, _sharp_edge_samples, _smooth,
                                   segment_turned)
 
@@ -46,7 +47,7 @@ def test_grid_pieces_match_their_references_on_random_data():
     xs = rng.uniform(x0, x0 + n_x * dx, n)
     dev = 0.05 * np.sin(3 * th) + 0.01 * xs + rng.normal(0, 0.01, n)
     rc = r_ref + rng.normal(0, 0.1, n)
-    umap = _native.UnwrappedMap(th, xs, dev, rc, n_th, n_x, x0, dx)
+    umap = _native.UnwrappedMap(th, xs, dev, rc, CylGrid.of_cells(n_th, x0, dx, n_x).as_native())
     flat = np.minimum((th / (2 * np.pi / n_th)).astype(int), n_th - 1) * n_x + np.minimum(((xs - x0) / dx).astype(int), n_x - 1)
     np.testing.assert_array_equal(umap.cell, flat)
     count = np.bincount(flat, minlength=n_th * n_x).reshape(n_th, n_x).astype(float)
@@ -75,9 +76,10 @@ def test_grid_pieces_match_their_references_on_random_data():
 def test_unwrapped_map_refuses_bad_input():
     from cvrepair_rs.errors import InputError
 
-    with pytest.raises(InputError, match="theta"):
-        _native.UnwrappedMap(np.array([7.0]), np.array([0.0]), np.array([0.0]), np.array([1.0]), 4, 4, 0.0, 1.0)
+    cells = CylGrid.of_cells(4, 0.0, 1.0, 4).as_native()
+    with pytest.raises(InputError, match="phi"):
+        _native.UnwrappedMap(np.array([7.0]), np.array([0.0]), np.array([0.0]), np.array([1.0]), cells)
     with pytest.raises(InputError, match="below the grid start"):
-        _native.UnwrappedMap(np.array([1.0]), np.array([-1.0]), np.array([0.0]), np.array([1.0]), 4, 4, 0.0, 1.0)
+        _native.UnwrappedMap(np.array([1.0]), np.array([-1.0]), np.array([0.0]), np.array([1.0]), cells)
     with pytest.raises(InputError, match="one of each per point"):
-        _native.UnwrappedMap(np.array([1.0, 2.0]), np.array([1.0]), np.array([0.0]), np.array([1.0]), 4, 4, 0.0, 1.0)
+        _native.UnwrappedMap(np.array([1.0, 2.0]), np.array([1.0]), np.array([0.0]), np.array([1.0]), cells)

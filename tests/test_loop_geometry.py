@@ -10,6 +10,7 @@ import trimesh
 
 from cvrepair_rs import InputError
 from cvrepair_rs import repair_loop as rl
+from cvrepair_rs.grid import CylGrid
 
 
 def test_loop_geometry_is_the_cads_radius_and_the_measured_height() -> None:
@@ -72,7 +73,7 @@ def test_demo_loop_plans_from_the_scan_not_the_simulator_config(simulated, monke
     assert 25.0 + true_height + 0.5 < captured["r_max"] < 25.0 + true_height + 1.5
     assert captured["r_max"] < 27.0 + 7.0 + 1.0 - 3.0
     # the repair region is the inspection's defects mapped at the CAD's radius
-    grid = rl.Grid.covering(0.0, 100.0, captured["r_max"], 0.5)
+    grid = CylGrid.covering(0.0, 100.0, captured["r_max"], 0.5)
     cutter_r = float(CellConfig().plan.cutter_radius_mm)
     np.testing.assert_array_equal(captured["region"](grid),
                                   rl.region_from_defects(grid, inspection.defects, cutter_r, cad_radius))

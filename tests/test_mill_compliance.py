@@ -64,7 +64,7 @@ def test_defaults_reproduce_the_papers_one_line_cut() -> None:
 
 def _slot_depth(truth: mill.MachineTruth, params: mill.MillParams, depth: float) -> float:
     r0 = 30.0
-    stock = _native.HeightField(-30.0, 30.0, 3600, 121, r0)
+    stock = _native.Stock(-30.0, 30.0, 3600, 121, r0)
     pts = np.array([[-20.0, 0.0, r0 - depth], [20.0, 0.0, r0 - depth]])
     axes = np.array([[0.0, 0.0, -1.0]] * 2)
     mill.execute([mill.RobotPass(pts, axes, 0.0)], stock, _native.Cutter("flat", 3.0, 30.0), truth, params)
@@ -85,7 +85,7 @@ def test_the_robot_moves_through_the_true_transform() -> None:
 
 
 def test_bad_passes_are_refused() -> None:
-    stock = _native.HeightField(-30.0, 30.0, 36, 11, 30.0)
+    stock = _native.Stock(-30.0, 30.0, 36, 11, 30.0)
     c = _native.Cutter("flat", 3.0, 30.0)
     truth = mill.MachineTruth(np.eye(4), np.eye(4), np.eye(4))
     with pytest.raises(InputError, match="pass 0: points_R"):

@@ -12,7 +12,8 @@ import trimesh
 
 from cvrepair_rs.archive import read_scan
 from cvrepair_rs.errors import PlanningError
-from cvrepair_rs.plan import HeightFieldInput, PlanParams, plan
+from cvrepair_rs.grid import HeightField
+from cvrepair_rs.plan import PlanParams, plan
 from cvrepair_rs.reconstruct import reconstruct
 from cvrepair_rs.sim import SimConfig
 from cvrepair_rs.sim.cell import Cell
@@ -84,7 +85,7 @@ def test_path_covers_the_true_lump_and_never_enters_the_pipe(planned) -> None:
     xs = np.arange(x0 - a - 3, x0 + a + 3, grid)
     PH, X = np.meshgrid(phis, xs, indexing="ij")
     truth = cfg.lump_height_mm * _bump(PH, X, R, (x0, th0), (a, b))
-    hf = HeightFieldInput(phis[0], grid / R, xs[0], grid, np.full(truth.shape, R), truth)
+    hf = HeightField.from_arrays(phis[0], grid / R, xs[0], grid, np.full(truth.shape, R), truth)
     p = planned.params
     remaining = remaining_after(planned, hf, p.cutter_kind, p.cutter_radius_mm)
     # Every bit of the true lump is cut down to within 0.1 mm of the nominal surface.

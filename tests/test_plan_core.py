@@ -12,7 +12,8 @@ import trimesh
 from cvrepair_rs import _native
 from cvrepair_rs.errors import InputError, PlanningError
 from cvrepair_rs.frames import Ry
-from cvrepair_rs.plan import HeightFieldInput, PlanParams, plan_height_field
+from cvrepair_rs.grid import HeightField
+from cvrepair_rs.plan import PlanParams, plan_height_field
 from plan_checks import lowest_cutter_radius, remaining_after
 
 R = 25.0
@@ -71,7 +72,7 @@ def _cylinder_cad(length: float = 120.0) -> trimesh.Trimesh:
     return m
 
 
-def _blob_field(h0: float, sig: float, x_c: float, phi_c: float = math.pi / 2, grid: float = 0.4) -> HeightFieldInput:
+def _blob_field(h0: float, sig: float, x_c: float, phi_c: float = math.pi / 2, grid: float = 0.4) -> HeightField:
     pad = 4 * sig + 14
     dphi = grid / R
     phis = np.arange(phi_c - pad / R, phi_c + pad / R, dphi)
@@ -79,7 +80,7 @@ def _blob_field(h0: float, sig: float, x_c: float, phi_c: float = math.pi / 2, g
     PH, X = np.meshgrid(phis, xs, indexing="ij")
     h = h0 * np.exp(-(((PH - phi_c) * R) ** 2 + (X - x_c) ** 2) / (2 * sig**2))
     h[h < 0.01] = 0.0
-    return HeightFieldInput(phis[0], dphi, xs[0], grid, np.full(h.shape, R), h)
+    return HeightField.from_arrays(phis[0], dphi, xs[0], grid, np.full(h.shape, R), h)
 
 
 @pytest.mark.parametrize("kind", ["flat", "ball"])
@@ -111,13 +112,13 @@ def test_a_defect_at_the_chuck_cannot_be_reached() -> None:
 
 def test_bad_height_fields_and_parameters_are_named() -> None:
     hf = _blob_field(h0=3.0, sig=3.0, x_c=60.0)
-    bad = HeightFieldInput(hf.phi0, hf.dphi, hf.x0, hf.dx, hf.nominal_radius_mm, -hf.excess_mm - 1.0)
+    bad = HeightField.from_arrays(hf.phi0, hf.dphi, hf.x0, hf.dx, hf.nominal_radius_mm, -hf.excess_mm - 1.0)
     with pytest.raises(InputError, match="excess"):
         plan_height_field(bad, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4), T_stage_part0=np.eye(4))
     with pytest.raises(InputError, match="cut width"):
         plan_height_field(hf, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4), T_stage_part0=np.eye(4),
                           params=PlanParams(stepover_mm=13.0))
-    flat = HeightFieldInput(hf.phi0, hf.dphi, hf.x0, hf.dx, hf.nominal_radius_mm, np.zeros_like(hf.excess_mm))
+    flat = HeightField.from_arrays(hf.phi0, hf.dphi, hf.x0, hf.dx, hf.nominal_radius_mm, np.zeros_like(hf.excess_mm))
     with pytest.raises(PlanningError, match="nothing to cut"):
         plan_height_field(flat, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4), T_stage_part0=np.eye(4))
 
@@ -134,7 +135,7 @@ def test_excess_straddling_phi_zero_plans_as_one_patch() -> None:
     rel = (PH + math.pi) % (2 * math.pi) - math.pi
     h = 3.0 * np.exp(-((rel * R) ** 2 + (X - 60.0) ** 2) / (2 * 4.0**2))
     h[h < 0.01] = 0.0
-    hf = HeightFieldInput(0.0, dphi, xs[0], grid, np.full(h.shape, R), h)
+    hf = HeightField.from_arrays(0.0, dphi, xs[0], grid, np.full(h.shape, R), h)
     assert h[0].any() and h[-1].any()
     tp = plan_height_field(hf, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4),
                            T_stage_part0=np.eye(4))

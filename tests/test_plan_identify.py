@@ -8,7 +8,8 @@ import numpy as np
 from cvrepair_rs.archive import read_scan
 from cvrepair_rs.identify import identify
 from cvrepair_rs.io import read_json
-from cvrepair_rs.plan import HeightFieldInput, load_defect_points, plan
+from cvrepair_rs.grid import HeightField
+from cvrepair_rs.plan import load_defect_points, plan
 from cvrepair_rs.sim import SimConfig
 from cvrepair_rs.sim.cell import Cell
 from cvrepair_rs.sim.parts import _bump
@@ -33,8 +34,8 @@ def test_plan_from_identify_outputs_cuts_the_true_lump(simulated, tmp_path) -> N
     phis = np.arange(th0 - (b + 3) / R, th0 + (b + 3) / R, 0.25 / R)
     xs = np.arange(x0 - a - 3, x0 + a + 3, 0.25)
     PH, X = np.meshgrid(phis, xs, indexing="ij")
-    truth = HeightFieldInput(phis[0], 0.25 / R, xs[0], 0.25, np.full(PH.shape, R),
-                             cfg.lump_height_mm * _bump(PH, X, R, (x0, th0), (a, b)))
+    truth = HeightField.from_arrays(phis[0], 0.25 / R, xs[0], 0.25, np.full(PH.shape, R),
+                                    cfg.lump_height_mm * _bump(PH, X, R, (x0, th0), (a, b)))
     left = remaining_after(tp, truth, tp.params.cutter_kind, tp.params.cutter_radius_mm)
     assert left.max() <= 0.1, left.max()
     assert lowest_cutter_radius(tp, tp.params.cutter_kind, tp.params.cutter_radius_mm) >= R - 0.01

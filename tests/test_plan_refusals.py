@@ -18,7 +18,8 @@ from cvrepair_rs.cli import app
 from cvrepair_rs.errors import InputError, PlanningError
 from cvrepair_rs.frames import Ry
 from cvrepair_rs.io import load_mesh, write_json, write_ply, write_stl
-from cvrepair_rs.plan import HeightFieldInput, NothingToCut, PlanParams, plan, plan_height_field
+from cvrepair_rs.grid import HeightField
+from cvrepair_rs.plan import NothingToCut, PlanParams, plan, plan_height_field
 
 from plan_checks import clay_lump_defect_points
 
@@ -33,7 +34,7 @@ def _cylinder_cad(length: float = 120.0) -> trimesh.Trimesh:
     return m
 
 
-def _blob_field(h0: float, sig: float = 5.0, x_c: float = 60.0, grid: float = 0.4) -> HeightFieldInput:
+def _blob_field(h0: float, sig: float = 5.0, x_c: float = 60.0, grid: float = 0.4) -> HeightField:
     phi_c, pad = math.pi / 2, 4 * sig + 14
     dphi = grid / R
     phis = np.arange(phi_c - pad / R, phi_c + pad / R, dphi)
@@ -41,7 +42,7 @@ def _blob_field(h0: float, sig: float = 5.0, x_c: float = 60.0, grid: float = 0.
     PH, X = np.meshgrid(phis, xs, indexing="ij")
     h = h0 * np.exp(-(((PH - phi_c) * R) ** 2 + (X - x_c) ** 2) / (2 * sig**2))
     h[h < 0.01] = 0.0
-    return HeightFieldInput(phis[0], dphi, xs[0], grid, np.full(h.shape, R), h)
+    return HeightField.from_arrays(phis[0], dphi, xs[0], grid, np.full(h.shape, R), h)
 
 
 def _plan_field(hf, **kw):

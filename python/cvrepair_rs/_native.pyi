@@ -296,15 +296,16 @@ def identify_stage(points: npt.NDArray[np.float64], profile: npt.NDArray[np.int3
                    cad_name: str, params_json: str, prior: npt.NDArray[np.float64],
                    scan_noise_json: str | None = None) -> dict[str, Any]:
     """The identify stage (cvrepair::identify): moves ``points`` (N, 3, prior part frame) into P in
-    place; returns json (defects.json's stage keys), deviation (N,), defect_points, grid, timings."""
+    place; returns json (defects.json's stage keys), deviation (N,), defect_points, deviation_map
+    (its CylGrid ``grid`` tuple and the (n_phi, n_x) per-cell fields), timings."""
     ...
 
 def identify_segment(points: npt.NDArray[np.float64], lateral_index: npt.NDArray[np.int64],
-                     theta: npt.NDArray[np.float64], x: npt.NDArray[np.float64], r: npt.NDArray[np.float64],
+                     phi: npt.NDArray[np.float64], x: npt.NDArray[np.float64], r: npt.NDArray[np.float64],
                      dev: npt.NDArray[np.float64], n_usable: int, params_json: str, spacing_mm: float,
                      cell_mm: float | None, sharp_edge_samples: npt.NDArray[np.float64]) -> dict[str, Any]:
     """The stage's segmentation on given lateral samples: json (defects, suppressed, thresholds),
-    defect_points, grid."""
+    defect_points, deviation_map."""
     ...
 
 def scan_sampling(points: npt.NDArray[np.float64], profile: npt.NDArray[np.int32], index: npt.NDArray[np.int32],
@@ -323,11 +324,12 @@ def cloud_spacing(points: npt.NDArray[np.float64]) -> float:
 # --- segmentation: the unwrapped deviation map of a turned part (owner: registration) ---
 
 class UnwrappedMap:
-    """Points binned on the unwrapped (theta rad, x mm) grid of a turned part (periodic in theta):
-    UnwrappedMap(theta (N,) in [0, 2 pi), x (N,) >= x0_mm, dev (N,) mm, r (N,) mm, n_theta, n_x,
-    x0_mm, dx_mm)."""
-    def __init__(self, theta: npt.NDArray[np.float64], x: npt.NDArray[np.float64], dev: npt.NDArray[np.float64],
-                 r: npt.NDArray[np.float64], n_theta: int, n_x: int, x0_mm: float, dx_mm: float) -> None: ...
+    """Points binned on the unwrapped (phi rad, x mm) grid of a turned part (periodic in phi):
+    UnwrappedMap(phi (N,) in [0, 2 pi), x (N,) mm, dev (N,) mm, r (N,) mm, grid), ``grid`` a
+    full-turn CylGrid's ``as_native()`` tuple of cell centres; each point goes to the cell whose
+    extent holds it."""
+    def __init__(self, phi: npt.NDArray[np.float64], x: npt.NDArray[np.float64], dev: npt.NDArray[np.float64],
+                 r: npt.NDArray[np.float64], grid: tuple[float, float, int, float, float, int]) -> None: ...
     @property
     def shape(self) -> tuple[int, int]: ...
     @property
@@ -339,7 +341,7 @@ class UnwrappedMap:
     @property
     def cell(self) -> npt.NDArray[np.uint32]: ...
     def smooth(self, values: npt.NDArray[np.float64], sigma_cells: float) -> npt.NDArray[np.float64]:
-        """Gaussian smoothing in cells: periodic in theta, zero-padded in x."""
+        """Gaussian smoothing in cells: periodic in phi, zero-padded in x."""
         ...
     def plane_heights(self, cells: npt.NDArray[np.int64], r_ref: float,
                       fallback: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -347,11 +349,11 @@ class UnwrappedMap:
         ...
 
 def grid_components(mask: npt.NDArray[np.bool_]) -> list[npt.NDArray[np.int64]]:
-    """8-connected components of a (n_theta, n_x) mask, periodic in theta: (n, 2) cell indices each."""
+    """8-connected components of a (n_phi, n_x) mask, periodic in phi: (n, 2) cell indices each."""
     ...
 
 def grid_dilate(region: npt.NDArray[np.bool_], free: npt.NDArray[np.bool_], steps: int) -> npt.NDArray[np.bool_]:
-    """Grow region by steps 8-neighbour rings (periodic in theta) into free cells."""
+    """Grow region by steps 8-neighbour rings (periodic in phi) into free cells."""
     ...
 
 # --- planning: tool path, collision, feed (owner: planning) ---
@@ -435,7 +437,7 @@ class Cutter:
 
 class Stock:
     """Stock of a turned part as radii r(phi, x) on the full-turn cylindrical grid, part frame
-    (centre line +x_P), mm/rad. Also exported as ``HeightField`` (its former name).
+    (centre line +x_P), mm/rad.
 
     Row j is phi_j = j * 2 pi / n_phi (the part's azimuth, about +x_P from +y_P toward +z_P);
     column i is x_i = x_min + i * dx. A ray's material is 0 <= rho <= r.
@@ -449,24 +451,15 @@ class Stock:
     @property
     def n_phi(self) -> int: ...
     @property
-    def n_theta(self) -> int:
-        """Deprecated name of n_phi."""
-    @property
     def n_x(self) -> int: ...
     @property
     def d_phi(self) -> float: ...
-    @property
-    def d_theta(self) -> float:
-        """Deprecated name of d_phi."""
     @property
     def dx(self) -> float: ...
     @property
     def x_range(self) -> tuple[float, float]: ...
     @property
     def phi(self) -> npt.NDArray[np.float64]: ...
-    @property
-    def theta(self) -> npt.NDArray[np.float64]:
-        """Deprecated name of phi (the part's azimuth)."""
     @property
     def grid(self) -> tuple[float, float, int, float, float, int]:
         """(phi0, dphi, n_phi, x0, dx, n_x), as cvrepair_rs.grid.CylGrid.from_native takes it."""
@@ -484,7 +477,6 @@ class Stock:
                     axis: npt.NDArray[np.float64], cutter: Cutter, tolerance_mm: float = 0.02) -> dict[str, float]: ...
     def to_mesh(self, stride_phi: int = 1, stride_x: int = 1) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]: ...
 
-HeightField = Stock
 
 def axial_meridian_from_vertices(
     x: npt.NDArray[np.float64], r: npt.NDArray[np.float64], tol_mm: float = 1e-4
@@ -527,5 +519,5 @@ def predict_cut(x_min_mm: float, x_max_mm: float, radii: npt.NDArray[np.float64]
                 axes: npt.NDArray[np.float64], cutter_kind: str, cutter_radius_mm: float, cutter_length_mm: float,
                 tolerance_mm: float = ..., min_depth_mm: float = ..., lift_per_mm2: float = ...,
                 max_lift_mm: float = ...) -> dict[str, Any]:
-    """The repair loop's predicted cut (part frame, mm): radii_after, owner, depth (n_theta, n_x);
+    """The repair loop's predicted cut (part frame, mm): radii_after, owner, depth (n_phi, n_x);
     per segment segment_pass, chip_mm2, segment_x_mm, lift_mm, segment_start/end/axis; point_chip_mm2."""

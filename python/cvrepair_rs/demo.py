@@ -253,6 +253,7 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
     from cvrepair_rs import devices as devices_mod
     from cvrepair_rs import mill as mill_mod
     from cvrepair_rs import repair_loop as rl
+    from cvrepair_rs.grid import CylGrid
     from cvrepair_rs.sim.cell import LONGITUDINAL
 
     cfg = ctx["cfg"]
@@ -303,18 +304,18 @@ def _repair_loop(ctx: dict[str, Any]) -> str:
     radius = geo.radius_mm
     cad_hf_cache: dict[Any, np.ndarray] = {}
 
-    def nominal(grid: rl.Grid) -> np.ndarray:
+    def nominal(grid: CylGrid) -> np.ndarray:
         key = (grid.n_phi, grid.n_x)
         if key not in cad_hf_cache:
             from cvrepair_rs import _native
 
-            cad_hf_cache[key] = _native.HeightField.from_mesh(cad.mesh, grid.x0, grid.x0 + grid.dx * (grid.n_x - 1),
-                                                              grid.n_phi, grid.n_x, 3.0 * radius).radii
+            cad_hf_cache[key] = _native.Stock.from_mesh(cad.mesh, grid.x0, grid.x0 + grid.dx * (grid.n_x - 1),
+                                                        grid.n_phi, grid.n_x, 3.0 * radius).radii
         return cad_hf_cache[key]
 
     cutter_r = float(getattr(cfg.plan, "cutter_radius_mm", 6.35))
 
-    def region(grid: rl.Grid) -> np.ndarray:
+    def region(grid: CylGrid) -> np.ndarray:
         return rl.region_from_defects(grid, insp0.defects, cutter_r, radius)
 
     before = truth.figures()
@@ -384,6 +385,7 @@ def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     plan = _stage_module("cvrepair_rs.plan", "plan")
     from cvrepair_rs import _native
     from cvrepair_rs import repair_loop as rl
+    from cvrepair_rs.grid import HeightField
     cad = _prepared_cad(ctx)
     cad_native = cad.mesh
     x_range = (float(np.min(cad.vertices[:, 0])), float(np.max(cad.vertices[:, 0])))
@@ -398,8 +400,7 @@ def _planner_for(ctx: dict[str, Any]) -> Callable[..., Any]:
     loop_plan_params = prm0.model_copy(update={"coverage_tol_mm": loop_tol})
 
     def planner(grid: Any, nominal_radius: np.ndarray, excess: np.ndarray) -> Any:
-        hf = plan.HeightFieldInput(grid.phi0, grid.dphi, grid.x0, grid.dx, np.ascontiguousarray(nominal_radius),
-                                   np.ascontiguousarray(excess))
+        hf = HeightField(grid, np.ascontiguousarray(nominal_radius), np.ascontiguousarray(excess))
         try:
             tp = plan.plan_height_field(hf, cad_mesh=cad_native, cad_x_range_mm=x_range, T_robot_table=T_rt,
                                         T_table_stage=T_ts, T_stage_part0=T_sp, params=loop_plan_params)

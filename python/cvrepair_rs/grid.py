@@ -6,7 +6,8 @@ Part frame P (docs/conventions.md): +x_P is the turned axis; a point is
 ``theta`` is a different quantity. Cell ``(j, i)`` is centred at ``phi0 + j dphi``, ``x0 + i dx``;
 arrays on the grid are ``(n_phi, n_x)``. The same grid is the Rust core's
 ``cvrepair::grid::CylGrid`` (``as_native()`` is the tuple the bindings take); the planner's height
-field, the repair loop's fields and the dexel stock (``_native.Stock.grid``) use it.
+field, the identification's deviation map, the repair loop's fields and the dexel stock
+(``_native.Stock.grid``) use it.
 """
 
 from __future__ import annotations
@@ -37,6 +38,14 @@ class CylGrid:
         from ``x_min`` to ``x_max`` (mm, both included)."""
         dphi = 2 * math.pi / n_phi
         return CylGrid(shift * dphi, dphi, n_phi, float(x_min), (x_max - x_min) / (n_x - 1), n_x)
+
+    @staticmethod
+    def of_cells(n_phi: int, x_start: float, dx: float, n_x: int) -> CylGrid:
+        """The full-turn grid whose ``n_phi`` cells start at ``phi = 0`` (centres at
+        ``(j + 1/2) 2 pi / n_phi``) and whose ``n_x`` cells of ``dx`` mm start at ``x_start`` (centres
+        at ``x_start + (i + 1/2) dx``): the identification's map (``CylGrid::full_turn_cells``)."""
+        dphi = 2 * math.pi / n_phi
+        return CylGrid(0.5 * dphi, dphi, int(n_phi), float(x_start) + 0.5 * dx, float(dx), int(n_x))
 
     @staticmethod
     def covering(x_min: float, x_max: float, r_max: float, pitch: float) -> CylGrid:

@@ -15,11 +15,11 @@ builds the :class:`Inspection`:
 3. **Signed deviation** of every point to the CAD surface (Rust, parry3d, sign from pseudo-normals;
    positive = excess material outside the nominal surface).
 4. **Segment** on the unwrapped surface of the turned part (+x_P is its centre line): every point
-   whose closest CAD point lies on the lateral surface is binned on a (theta, x) grid of cell
+   whose closest CAD point lies on the lateral surface is binned on a (phi, x) grid of cell
    ``grid_mm`` (default :func:`grid_cell_from_sampling`: twice the scan's spacing, never finer
-   than the scan's sample steps along theta and x, so no cell has to be empty). The per-cell mean deviation is smoothed by a
-   normalised Gaussian (periodic in theta); its robust noise ``sigma_map`` (1.4826 MAD over the
-   part) sets the thresholds. A defect is a connected region (8-neighbour, periodic in theta) of
+   than the scan's sample steps along phi and x, so no cell has to be empty). The per-cell mean deviation is smoothed by a
+   normalised Gaussian (periodic in phi); its robust noise ``sigma_map`` (1.4826 MAD over the
+   part) sets the thresholds. A defect is a connected region (8-neighbour, periodic in phi) of
    cells beyond ``grow_k_sigma * sigma_map`` of one sign that contains at least one cell beyond
    ``k_sigma * sigma_map`` (hysteresis), dilated by ``dilate_cells`` so the thin fringe of a smooth
    defect is integrated too. ``area_mm2`` is the footprint beyond the grow threshold (before
@@ -30,9 +30,9 @@ builds the :class:`Inspection`:
    local plane fitted to the raw points of its 3 x 3 neighbourhood where they span both grid
    axes, else the cell mean; a defect with more than ``MAX_FALLBACK_FRACTION`` of its cells
    without a plane is refused (noise is zero-mean, so sums
-   are unbiased; a plain cell mean aliases with the scan's sampling phase): volume ``V = sum ((r + h)^2 - r^2) / 2 dtheta dx`` between the nominal radius ``r``
+   are unbiased; a plain cell mean aliases with the scan's sampling phase): volume ``V = sum ((r + h)^2 - r^2) / 2 dphi dx`` between the nominal radius ``r``
    and the measured surface (the exact volume element of a radial height field), the volume
-   centroid (the same cylindrical moments), the footprint area ``sum r dtheta dx``, and the maximum
+   centroid (the same cylindrical moments), the footprint area ``sum r dphi dx``, and the maximum
    height/depth from a quadratic fit of the raw points within ``peak_fit_radius_mm`` of the
    smoothed peak (a raw maximum would be biased upward by the noise, a smoothed one downward).
 6. **False features at sharp geometry** (a line scanner's "small cavities mistaken as tiny bumps"
@@ -64,6 +64,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cvrepair_rs import _native, frames
 from cvrepair_rs.cad import check_prepared
 from cvrepair_rs.errors import GeometryError, InputError
+from cvrepair_rs.grid import CylGrid
 from cvrepair_rs.register import ICPParams
 
 
@@ -93,10 +94,10 @@ def scan_sampling(points_P: np.ndarray, profile: np.ndarray, index: np.ndarray, 
     """The sample steps of a line scan on the unwrapped surface of a turned part (axis +x_P):
     from the median displacement between consecutive points of a profile and between the same
     point of consecutive profiles (same station), each split into its arc component
-    ``s = r dtheta`` and its axial component ``x`` (mm); computed by the core
+    ``s = r dphi`` and its axial component ``x`` (mm); computed by the core
     (``cvrepair::identify::sampling``).
 
-    ``step_theta_mm`` / ``step_x_mm`` are the extents along each grid axis of one cell of that
+    ``step_phi_mm`` / ``step_x_mm`` are the extents along each grid axis of one cell of that
     sampling lattice (sum of the two steps' components): any axis-aligned rectangle at least that
     large holds a sample wherever it lies, so a grid cell no smaller never has to be empty.
     ``step_profile_mm`` / ``step_index_mm`` are the 3D lengths of the two steps."""
@@ -111,7 +112,7 @@ def grid_cell_from_sampling(spacing_mm: float, sampling: dict[str, float]) -> fl
     with an anisotropic scan (0.17 mm of arc between profiles, 1 mm between points) the
     nearest-neighbour spacing follows the fine axis and a 2 x spacing cell would leave most cells
     empty along the coarse one."""
-    return float(max(2.0 * spacing_mm, sampling.get("step_theta_mm", 0.0), sampling.get("step_x_mm", 0.0)))
+    return float(max(2.0 * spacing_mm, sampling.get("step_phi_mm", 0.0), sampling.get("step_x_mm", 0.0)))
 
 
 def pca_neighbours_for_sampling(sampling: dict[str, float], default: int = 10) -> int:
@@ -144,8 +145,8 @@ class IdentifyParams(BaseModel):
         2.0, ge=0, description="smaller regions are not reported; when not given, at least MIN_AREA_CELLS grid cells "
                                "(a region smaller than that is not resolved by the grid)")
     grid_mm: float | None = Field(
-        None, gt=0, description="cell of the unwrapped (theta, x) grid; None = from the scan's sampling "
-                                "(grid_cell_from_sampling: 2 x scan spacing, never finer than the sample steps along theta or x)")
+        None, gt=0, description="cell of the unwrapped (phi, x) grid; None = from the scan's sampling "
+                                "(grid_cell_from_sampling: 2 x scan spacing, never finer than the sample steps along phi or x)")
     smoothing_cells: float = Field(1.0, ge=0, description="Gaussian sigma of the map smoothing, in cells")
     dilate_cells: int = Field(2, ge=0, le=10, description="cells added around each region to integrate its fringe")
     peak_fit_radius_mm: float = Field(
@@ -158,14 +159,16 @@ class IdentifyParams(BaseModel):
 
 
 @dataclass
-class DeviationGrid:
-    """The unwrapped deviation map of a turned part (part frame P): cell centres ``theta_rad``
-    (n_theta,) and ``x_mm`` (n_x,); per cell ``count``, raw mean ``deviation_mm`` (NaN where
-    empty), ``smoothed_mm``, nominal radius ``radius_mm`` and defect ``label`` (0 = none, i = the
-    i-th defect); ``covered`` marks cells the smoothed map is defined on (data nearby)."""
+class DeviationMap:
+    """The unwrapped deviation map of a turned part on its full-turn ``grid``
+    (:class:`cvrepair_rs.grid.CylGrid`, part frame P): cell ``(j, i)`` is centred at azimuth
+    ``grid.phi[j]`` (rad) and axial position ``grid.x[i]`` (mm). Per cell, (n_phi, n_x): ``count``,
+    raw mean ``deviation_mm`` (NaN where empty), ``smoothed_mm``, nominal radius ``radius_mm`` and
+    defect ``label`` (0 = none, i = the i-phi defect); ``covered`` marks cells the smoothed map is
+    defined on (data nearby). Written as ``deviation_grid.npz`` (:meth:`npz_arrays`), read back by
+    :meth:`load`."""
 
-    theta_rad: np.ndarray
-    x_mm: np.ndarray
+    grid: CylGrid
     count: np.ndarray
     deviation_mm: np.ndarray
     smoothed_mm: np.ndarray
@@ -174,21 +177,70 @@ class DeviationGrid:
     covered: np.ndarray | None = None
 
     @property
-    def dtheta(self) -> float:
-        """Cell size along theta, rad."""
-        return float(2 * np.pi / self.theta_rad.shape[0])
+    def phi_rad(self) -> np.ndarray:
+        """Row centres, azimuth about +x_P (rad), (n_phi,)."""
+        return self.grid.phi
 
     @property
-    def dx(self) -> float:
-        """Cell size along x, mm."""
-        return float(self.x_mm[1] - self.x_mm[0]) if self.x_mm.shape[0] > 1 else 1.0
+    def x_mm(self) -> np.ndarray:
+        """Column centres along +x_P (mm), (n_x,)."""
+        return self.grid.x
+
+    def npz_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of ``deviation_grid.npz``: ``phi_rad`` and ``x_mm`` (cell centres, rad and
+        mm), ``dphi_rad`` and ``dx_mm`` (cell sizes) and the per-cell fields."""
+        return {"phi_rad": self.phi_rad, "x_mm": self.x_mm, "dphi_rad": np.float64(self.grid.dphi),
+                "dx_mm": np.float64(self.grid.dx), "count": self.count, "deviation_mm": self.deviation_mm,
+                "smoothed_mm": self.smoothed_mm, "radius_mm": self.radius_mm, "label": self.label,
+                "covered": self.covered if self.covered is not None else self.count > 0}
+
+    @staticmethod
+    def load(path: str | os.PathLike[str]) -> DeviationMap:
+        """Read a ``deviation_grid.npz``. Files written before the azimuth was named ``phi`` carry
+        the row centres as ``theta_rad`` and no cell sizes; both are accepted (the sizes then
+        follow from the centres). Refuses (InputError naming the file) a missing field, a shape
+        that does not match the grid, or rows that are not a regular full turn."""
+        p = Path(path)
+        try:
+            with np.load(p) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as e:
+            raise InputError(f"{p}: not a readable deviation map (.npz): {e}") from None
+        if "phi_rad" not in arrays and "theta_rad" in arrays:
+            arrays["phi_rad"] = arrays.pop("theta_rad")
+        missing = [k for k in ("phi_rad", "x_mm", "count", "deviation_mm", "smoothed_mm", "radius_mm", "label")
+                   if k not in arrays]
+        if missing:
+            raise InputError(f"{p}: deviation map without {', '.join(missing)}; expected the arrays identify writes")
+        phi, x = np.asarray(arrays["phi_rad"], np.float64), np.asarray(arrays["x_mm"], np.float64)
+        n_phi, n_x = phi.shape[0], x.shape[0]
+        if n_phi < 2 or not np.all(np.isfinite(phi)) or not np.all(np.isfinite(x)):
+            raise InputError(f"{p}: phi_rad has {n_phi} finite row centres; expected at least 2")
+        dphi = 2 * np.pi / n_phi
+        if np.max(np.abs(phi - (phi[0] + np.arange(n_phi) * dphi))) > 1e-6 * dphi:
+            raise InputError(f"{p}: phi_rad is not a regular full turn of {n_phi} rows (spacing 2 pi / {n_phi} "
+                             f"rad expected to 1e-6 of a cell)")
+        if "dx_mm" in arrays:
+            dx = float(arrays["dx_mm"])
+        elif n_x > 1:
+            dx = float(x[1] - x[0])
+        else:
+            raise InputError(f"{p}: one column and no dx_mm: the axial cell size is unknown")
+        if not (dx > 0) or (n_x > 1 and np.max(np.abs(np.diff(x) - dx)) > 1e-6 * dx):
+            raise InputError(f"{p}: x_mm is not a regular increasing axis (cell {dx} mm)")
+        grid = CylGrid(float(phi[0]), dphi, n_phi, float(x[0]), dx, n_x)
+        for k in ("count", "deviation_mm", "smoothed_mm", "radius_mm", "label", "covered"):
+            if k in arrays and np.shape(arrays[k]) != grid.shape:
+                raise InputError(f"{p}: {k} has shape {np.shape(arrays[k])}; expected the grid's {grid.shape}")
+        return DeviationMap(grid, arrays["count"], arrays["deviation_mm"], arrays["smoothed_mm"], arrays["radius_mm"],
+                            arrays["label"], arrays.get("covered"))
 
 
 @dataclass
 class Inspection:
     """The result of :func:`identify`: ``defects`` (dicts as in ``defects.json``), ``cloud`` (the
     scan in the part frame with ``scalars["deviation"]`` mm), ``registration`` (dict),
-    ``thresholds`` (dict), ``grid`` (:class:`DeviationGrid`), ``defect_points`` (one index array
+    ``thresholds`` (dict), ``deviation_map`` (:class:`DeviationMap`), ``defect_points`` (one index array
     into ``cloud`` per defect), ``suppressed`` (regions rejected and why), ``warnings``,
     ``timings`` (s per phase)."""
 
@@ -196,7 +248,7 @@ class Inspection:
     cloud: Any
     registration: dict[str, Any]
     thresholds: dict[str, Any]
-    grid: DeviationGrid
+    deviation_map: DeviationMap
     defect_points: list[np.ndarray]
     suppressed: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -272,11 +324,8 @@ class Inspection:
             io.write_ply(out / name, self.cloud.points[idx], scalars={"deviation": dev[idx]},
                          comment=f"frame part\nunits mm\ndefect {d['id']} ({d['kind']})")
             written[name] = out / name
-        g = self.grid
         with io.atomic_path(out / "deviation_grid.npz") as tmp:
-            _write_npz(tmp, theta_rad=g.theta_rad, x_mm=g.x_mm, count=g.count, deviation_mm=g.deviation_mm,
-                       smoothed_mm=g.smoothed_mm, radius_mm=g.radius_mm, label=g.label,
-                       covered=g.covered if g.covered is not None else g.count > 0)
+            _write_npz(tmp, **self.deviation_map.npz_arrays())
         written["deviation_grid.npz"] = out / "deviation_grid.npz"
         return written
 
@@ -332,14 +381,14 @@ _COLOUR_BLOCK = 1 << 16
 
 
 def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
-    """PNG of the unwrapped (theta, x) deviation map (part frame): diverging colours centred on
+    """PNG of the unwrapped (phi, x) deviation map (part frame): diverging colours centred on
     zero, a colour bar in mm, each defect outlined and numbered."""
-    g = insp.grid
+    g = insp.deviation_map
     lim = insp.colour_limit_mm()
     fig = _figure(figsize=(10, 5.5), dpi=110)
     ax = fig.subplots()
     shown = np.where(g.covered if g.covered is not None else g.count > 0, g.smoothed_mm, np.nan)
-    extent = (g.x_mm[0] - g.dx / 2, g.x_mm[-1] + g.dx / 2, 0.0, 360.0)
+    extent = (g.x_mm[0] - g.grid.dx / 2, g.x_mm[-1] + g.grid.dx / 2, 0.0, 360.0)
     # The figure has about 1000 x 600 pixels: a finer grid (an industrial scan's has millions of
     # cells) is block-averaged to that first, which looks the same and draws many times faster.
     f0, f1 = max(1, -(-shown.shape[0] // 600)), max(1, -(-shown.shape[1] // 1000))
@@ -349,7 +398,7 @@ def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
     cb.set_label("signed deviation from CAD, mm  (+ excess, - missing)")
     if insp.defects:
         inside = _block_mean((g.label > 0).astype(float), f0, f1)
-        ax.contour(_block_mean(g.x_mm[None, :], 1, f1)[0], np.degrees(_block_mean(g.theta_rad[:, None], f0, 1)[:, 0]),
+        ax.contour(_block_mean(g.x_mm[None, :], 1, f1)[0], np.degrees(_block_mean(g.phi_rad[:, None], f0, 1)[:, 0]),
                    inside, levels=[0.5], colors="k", linewidths=0.8)
     for d in insp.defects:
         x, y, z = d["peak_mm"]
@@ -357,7 +406,7 @@ def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
                     (x, np.degrees(np.arctan2(z, y)) % 360), fontsize=8, ha="left", va="bottom",
                     bbox={"boxstyle": "round", "fc": "white", "alpha": 0.8})
     ax.set_xlabel("x along the part axis, mm (part frame)")
-    ax.set_ylabel("theta about +x, deg")
+    ax.set_ylabel("phi (part azimuth) about +x, deg")
     t = insp.thresholds
     ax.set_title(f"deviation map: {len(insp.defects)} defect(s); noise {t['noise_sigma_mm']:.3f} mm, "
                  f"threshold {t['seed_threshold_mm']:.3f} mm (map), min area {t['min_area_mm2']} mm$^2$", fontsize=9)
@@ -450,7 +499,7 @@ def _gauss_kernel(sigma: float) -> np.ndarray:
 
 
 def _smooth(a: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable Gaussian filter: periodic along axis 0 (theta), zero-padded along axis 1 (x)."""
+    """Separable Gaussian filter: periodic along axis 0 (phi), zero-padded along axis 1 (x)."""
     k = _gauss_kernel(sigma)
     r = k.shape[0] // 2
     if r == 0:
@@ -504,11 +553,11 @@ def _dilate(region: np.ndarray, free: np.ndarray, steps: int) -> np.ndarray:
     return out
 
 
-def _cell_heights(cells: np.ndarray, th: np.ndarray, xs: np.ndarray, dev: np.ndarray, order: np.ndarray,
-                  starts: np.ndarray, n_th: int, n_x: int, theta_c: np.ndarray, x_c: np.ndarray, r_ref: float,
+def _cell_heights(cells: np.ndarray, phi: np.ndarray, xs: np.ndarray, dev: np.ndarray, order: np.ndarray,
+                  starts: np.ndarray, n_phi: int, n_x: int, phi_c: np.ndarray, x_c: np.ndarray, r_ref: float,
                   fallback: np.ndarray) -> np.ndarray:
     """Height at the centre of each of ``cells`` ((n, 2) indices) from a linear least-squares fit
-    ``h = a + b s + c u`` to the raw points of its 3 x 3 cell neighbourhood (s = r dtheta, u = dx).
+    ``h = a + b s + c u`` to the raw points of its 3 x 3 cell neighbourhood (s = r dphi, u = dx).
 
     Why not the cell mean: scan samples rarely align with the grid, so a cell holds its samples off
     centre (one row instead of two where the sampling phase slips); over a sloped defect the mean
@@ -518,7 +567,7 @@ def _cell_heights(cells: np.ndarray, th: np.ndarray, xs: np.ndarray, dev: np.nda
     for k, (i, j) in enumerate(cells):
         idx = []
         for di in (-1, 0, 1):
-            a = (i + di) % n_th
+            a = (i + di) % n_phi
             for dj in (-1, 0, 1):
                 b = j + dj
                 if 0 <= b < n_x:
@@ -528,7 +577,7 @@ def _cell_heights(cells: np.ndarray, th: np.ndarray, xs: np.ndarray, dev: np.nda
         if sel.shape[0] < 4:
             out[k] = fallback[k]
             continue
-        s_ = r_ref * ((th[sel] - theta_c[i] + np.pi) % (2 * np.pi) - np.pi)
+        s_ = r_ref * ((phi[sel] - phi_c[i] + np.pi) % (2 * np.pi) - np.pi)
         u_ = xs[sel] - x_c[j]
         A = np.column_stack([np.ones_like(s_), s_, u_])
         coef, _, rank, _ = np.linalg.lstsq(A, dev[sel], rcond=None)
@@ -536,27 +585,27 @@ def _cell_heights(cells: np.ndarray, th: np.ndarray, xs: np.ndarray, dev: np.nda
     return out
 
 
-def _circular_range(theta: np.ndarray, dth: float) -> list[float]:
+def _circular_range(phi: np.ndarray, dphi: float) -> list[float]:
     """[start, end] rad (end may exceed 2 pi) of the shortest arc holding every angle in
-    ``theta`` (sorted cell centres, in [0, 2 pi)), widened by half a cell each side: the
-    complement of the largest gap, so a defect across theta = 0 gets a short range."""
-    t = np.sort(theta)
+    ``phi`` (sorted cell centres, in [0, 2 pi)), widened by half a cell each side: the
+    complement of the largest gap, so a defect across phi = 0 gets a short range."""
+    t = np.sort(phi)
     gaps = np.diff(np.concatenate([t, [t[0] + 2 * np.pi]]))
     k = int(np.argmax(gaps))
     start = t[(k + 1) % t.shape[0]]
     end = t[k] + (2 * np.pi if k + 1 < t.shape[0] else 0.0)
-    return [float(start - dth / 2), float(end + dth / 2)]
+    return [float(start - dphi / 2), float(end + dphi / 2)]
 
 
-def _peak_height(theta: np.ndarray, x: np.ndarray, dev: np.ndarray, r: float, peak: tuple[float, float],
+def _peak_height(phi: np.ndarray, x: np.ndarray, dev: np.ndarray, r: float, peak: tuple[float, float],
                  radius: float, sign: float) -> float:
     """Extreme of a quadratic fitted to the raw deviations within ``radius`` of ``peak``
-    (unwrapped coordinates s = r dtheta and x), as a magnitude."""
+    (unwrapped coordinates s = r dphi and x), as a magnitude."""
     # the band |dx| <= radius first: the full-size temporaries of the distance test over every
     # lateral point were the segmentation's largest allocation
     band = np.flatnonzero(np.abs(x - peak[1]) <= radius * (1 + 1e-9))
-    theta, x, dev = theta[band], x[band], dev[band]
-    ds = r * ((theta - peak[0] + np.pi) % (2 * np.pi) - np.pi)
+    phi, x, dev = phi[band], x[band], dev[band]
+    ds = r * ((phi - peak[0] + np.pi) % (2 * np.pi) - np.pi)
     dx = x - peak[1]
     near = ds**2 + dx**2 <= radius**2
     if near.sum() < 12:
@@ -610,7 +659,7 @@ def _sharp_edge_samples(vertices: np.ndarray, faces: np.ndarray, angle_deg: floa
 def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndarray, normal: np.ndarray,
                    usable: np.ndarray, params: IdentifyParams, spacing: float,
                    sharp_edges: np.ndarray, *, reference: bool = False, cell_mm: float | None = None,
-                   ) -> tuple[list[dict], list[np.ndarray], list[dict], DeviationGrid, dict]:
+                   ) -> tuple[list[dict], list[np.ndarray], list[dict], DeviationMap, dict]:
     """Segment the deviation of a turned part (axis +x_P) into defects on the unwrapped grid.
 
     Inputs are per point in P (mm): scan points, signed deviation, closest CAD point and CAD
@@ -636,7 +685,7 @@ def segment_turned(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndar
         int(np.count_nonzero(usable)), _params_json(params), float(spacing), cell_mm,
         np.ascontiguousarray(np.asarray(sharp_edges, dtype=np.float64).reshape(-1, 3)))
     doc = json.loads(out["json"])
-    return doc["defects"], list(out["defect_points"]), doc["suppressed"], _grid(out["grid"]), doc["thresholds"]
+    return doc["defects"], list(out["defect_points"]), doc["suppressed"], _deviation_map(out["deviation_map"]), doc["thresholds"]
 
 
 def _params_json(params: IdentifyParams) -> str:
@@ -649,15 +698,15 @@ def _params_json(params: IdentifyParams) -> str:
     return json.dumps(doc)
 
 
-def _grid(g: dict[str, np.ndarray]) -> DeviationGrid:
-    return DeviationGrid(theta_rad=g["theta_rad"], x_mm=g["x_mm"], count=g["count"], deviation_mm=g["deviation_mm"],
-                         smoothed_mm=g["smoothed_mm"], radius_mm=g["radius_mm"], label=g["label"], covered=g["covered"])
+def _deviation_map(m: dict[str, Any]) -> DeviationMap:
+    return DeviationMap(CylGrid.from_native(m["grid"]), count=m["count"], deviation_mm=m["deviation_mm"],
+                        smoothed_mm=m["smoothed_mm"], radius_mm=m["radius_mm"], label=m["label"], covered=m["covered"])
 
 
 def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, closest: np.ndarray, normal: np.ndarray,
                                usable: np.ndarray, params: IdentifyParams, spacing: float,
                                sharp_edges: np.ndarray, *, cell_mm: float | None = None,
-                               ) -> tuple[list[dict], list[np.ndarray], list[dict], DeviationGrid, dict]:
+                               ) -> tuple[list[dict], list[np.ndarray], list[dict], DeviationMap, dict]:
     """The NumPy reference of :func:`segment_turned` (same inputs and outputs), kept for the tests
     that check the native segmentation (``cvrepair::identify::segment``) against it."""
     lateral = usable & (np.abs(normal[:, 0]) < params.lateral_normal_max)
@@ -665,31 +714,31 @@ def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, close
         raise InputError("identify: fewer than 10 scan points lie on the lateral surface of the turned CAD part; "
                          "is +x_P the part's centre line?")
     idx_lat = np.nonzero(lateral)[0]
-    th = np.arctan2(closest[idx_lat, 2], closest[idx_lat, 1]) % (2 * np.pi)
+    phi = np.arctan2(closest[idx_lat, 2], closest[idx_lat, 1]) % (2 * np.pi)
     xs = closest[idx_lat, 0]
     rc = np.hypot(closest[idx_lat, 1], closest[idx_lat, 2])
     dev = deviation[idx_lat]
     cell = params.grid_mm or cell_mm or 2.0 * spacing
     r_ref = float(np.median(rc))
-    n_th = max(8, int(np.ceil(2 * np.pi * r_ref / cell)))
-    dth = 2 * np.pi / n_th
+    n_phi = max(8, int(np.ceil(2 * np.pi * r_ref / cell)))
+    dphi = 2 * np.pi / n_phi
     x0, x1 = float(xs.min()), float(xs.max())
     n_x = max(1, int(np.ceil((x1 - x0) / cell)))
     dx = (x1 - x0) / n_x if x1 > x0 else cell
-    theta_c = (np.arange(n_th) + 0.5) * dth
+    phi_c = (np.arange(n_phi) + 0.5) * dphi
     x_c = x0 + (np.arange(n_x) + 0.5) * dx
-    it = np.minimum((th / dth).astype(int), n_th - 1)
+    it = np.minimum((phi / dphi).astype(int), n_phi - 1)
     ix = np.minimum(((xs - x0) / dx).astype(int), n_x - 1)
     flat = it * n_x + ix
-    count = np.bincount(flat, minlength=n_th * n_x).reshape(n_th, n_x).astype(float)
-    sum_dev = np.bincount(flat, weights=dev, minlength=n_th * n_x).reshape(n_th, n_x)
-    sum_r = np.bincount(flat, weights=rc, minlength=n_th * n_x).reshape(n_th, n_x)
+    count = np.bincount(flat, minlength=n_phi * n_x).reshape(n_phi, n_x).astype(float)
+    sum_dev = np.bincount(flat, weights=dev, minlength=n_phi * n_x).reshape(n_phi, n_x)
+    sum_r = np.bincount(flat, weights=rc, minlength=n_phi * n_x).reshape(n_phi, n_x)
     order = np.argsort(flat, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n_th * n_x))])
+    starts = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n_phi * n_x))])
     smooth, components, dilate = _smooth, _components, _dilate
 
     def heights(region: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-        return _cell_heights(np.argwhere(region), th, xs, dev, order, starts, n_th, n_x, theta_c, x_c, r_ref, fallback)
+        return _cell_heights(np.argwhere(region), phi, xs, dev, order, starts, n_phi, n_x, phi_c, x_c, r_ref, fallback)
     has = count > 0
     mean_dev = np.where(has, sum_dev / np.maximum(count, 1), np.nan)
     radius = np.where(has, sum_r / np.maximum(count, 1), r_ref)
@@ -704,17 +753,17 @@ def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, close
     seed_t, grow_t = params.k_sigma * sigma_map, params.grow_k_sigma * sigma_map
     min_area = params.min_area_mm2
     if "min_area_mm2" not in params.model_fields_set:
-        min_area = max(min_area, MIN_AREA_CELLS * r_ref * dth * dx)
+        min_area = max(min_area, MIN_AREA_CELLS * r_ref * dphi * dx)
     occupied = count > 0
-    # Per cell: points in its 3 x 3 neighbourhood, and how many of its rows (theta) and columns
+    # Per cell: points in its 3 x 3 neighbourhood, and how many of its rows (phi) and columns
     # (x) of neighbours hold any: a plane needs points spread along both.
-    neigh_count = np.zeros((n_th, n_x))
-    rows_hit = np.zeros((n_th, n_x), dtype=np.int32)
-    cols_hit = np.zeros((n_th, n_x), dtype=np.int32)
-    col_any = np.zeros((3, n_th, n_x), dtype=bool)
+    neigh_count = np.zeros((n_phi, n_x))
+    rows_hit = np.zeros((n_phi, n_x), dtype=np.int32)
+    cols_hit = np.zeros((n_phi, n_x), dtype=np.int32)
+    col_any = np.zeros((3, n_phi, n_x), dtype=bool)
     for k, di in enumerate((-1, 0, 1)):
         rolled_c, rolled_o = np.roll(count, -di, axis=0), np.roll(occupied, -di, axis=0)
-        row_any = np.zeros((n_th, n_x), dtype=bool)
+        row_any = np.zeros((n_phi, n_x), dtype=bool)
         for m, dj in enumerate((-1, 0, 1)):
             sh_c, sh_o = np.zeros_like(rolled_c), np.zeros_like(rolled_o)
             if dj > 0:
@@ -742,8 +791,8 @@ def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, close
         # points far from every edge, which took a k-d tree over edge rings seconds per defect.
         offsets, _, _ = edge_tree.query_radius(np.ascontiguousarray(points_P[idx_lat[core]]), margin)
         return float(np.mean(np.diff(np.asarray(offsets)) > 0))
-    label = np.zeros((n_th, n_x), dtype=np.int32)
-    taken = np.zeros((n_th, n_x), dtype=bool)
+    label = np.zeros((n_phi, n_x), dtype=np.int32)
+    taken = np.zeros((n_phi, n_x), dtype=bool)
     defects, members, suppressed = [], [], []
     point_cell = flat
     for kind, sign in (("excess", 1.0), ("missing", -1.0)):
@@ -754,7 +803,7 @@ def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, close
                 continue
             region = np.zeros_like(grow)
             region[comp[:, 0], comp[:, 1]] = True
-            core_area = float(np.sum(radius[region] * dth * dx))
+            core_area = float(np.sum(radius[region] * dphi * dx))
             core_points = region.ravel()[point_cell]
             region = dilate(region, ~taken & ~(-sign * smoothed > grow_t), params.dilate_cells)
             in_region = region.ravel()[point_cell]
@@ -767,23 +816,23 @@ def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, close
                 h_map[fit] = heights(fit, fallback[fit])
             h_cell = h_map[region]
             fallback_fraction = float(np.mean(no_plane[region]))
-            area = float(np.sum(r_cell * dth * dx))
+            area = float(np.sum(r_cell * dphi * dx))
             r_in, r_out = r_cell, r_cell + h_cell
-            dV = (r_out**2 - r_in**2) / 2 * dth * dx
+            dV = (r_out**2 - r_in**2) / 2 * dphi * dx
             vol = float(np.sum(dV))
             if core_area < min_area or sign * vol <= 0 or pts_idx.shape[0] == 0:
                 continue
             ti, xi = np.nonzero(region)
-            m_r = (r_out**3 - r_in**3) / 3 * dth * dx
-            centroid = np.array([np.sum(x_c[xi] * dV) / vol, np.sum(np.cos(theta_c[ti]) * m_r) / vol,
-                                 np.sum(np.sin(theta_c[ti]) * m_r) / vol])
+            m_r = (r_out**3 - r_in**3) / 3 * dphi * dx
+            centroid = np.array([np.sum(x_c[xi] * dV) / vol, np.sum(np.cos(phi_c[ti]) * m_r) / vol,
+                                 np.sum(np.sin(phi_c[ti]) * m_r) / vol])
             k_peak = int(np.argmax(sign * np.where(region, smoothed, -np.inf * sign)))
-            pk = (theta_c[k_peak // n_x], x_c[k_peak % n_x])
+            pk = (phi_c[k_peak // n_x], x_c[k_peak % n_x])
             # The quadratic must see the cap of the defect only, not its flanks: the fit radius is
             # capped at 0.4 of the footprint's equivalent radius, but never below one grid cell:
             # a smaller disc around a cell centre can hold no sample at all.
             fit_r = max(min(params.peak_fit_radius_mm, 0.4 * np.sqrt(core_area / np.pi)), cell)
-            height = _peak_height(th, xs, dev, float(radius.ravel()[k_peak]), pk, fit_r, sign)
+            height = _peak_height(phi, xs, dev, float(radius.ravel()[k_peak]), pk, fit_r, sign)
             frac_edge = near_edge_fraction(core_points)
             entry_region = {"kind": kind, "area_mm2": core_area, "max_height_mm": height, "n_points": int(pts_idx.shape[0]),
                             "centroid_mm": centroid, "near_sharp_edge_fraction": frac_edge}
@@ -813,21 +862,21 @@ def _segment_turned_reference(points_P: np.ndarray, deviation: np.ndarray, close
                 "integration_area_mm2": area,
                 "n_points": int(pts_idx.shape[0]),
                 "peak_mm": np.array([pk[1], peak_r * np.cos(pk[0]), peak_r * np.sin(pk[0])]),
-                "theta_range_rad": _circular_range(theta_c[np.unique(ti)], dth),
+                "phi_range_rad": _circular_range(phi_c[np.unique(ti)], dphi),
                 "x_range_mm": [float(x_c[xi].min() - dx / 2), float(x_c[xi].max() + dx / 2)],
                 "near_sharp_edge_fraction": frac_edge,
                 "point_cloud": f"defect_{len(defects) + 1:02d}.ply",
             })
             members.append(pts_idx)
-    grid = DeviationGrid(theta_rad=theta_c, x_mm=x_c, count=count.astype(np.int32), deviation_mm=mean_dev,
-                         smoothed_mm=smoothed, radius_mm=radius, label=label, covered=covered)
+    grid = DeviationMap(CylGrid.of_cells(n_phi, x0, dx, n_x), count=count.astype(np.int32), deviation_mm=mean_dev,
+                        smoothed_mm=smoothed, radius_mm=radius, label=label, covered=covered)
     thresholds = {
         "noise_sigma_mm": sigma_pt, "noise_source": "given" if params.noise_mm else "measured (1.4826 MAD of lateral deviations)",
         "map_sigma_mm": sigma_map, "k_sigma": params.k_sigma, "seed_threshold_mm": seed_t,
         "grow_k_sigma": params.grow_k_sigma, "grow_threshold_mm": grow_t, "min_area_mm2": min_area,
         "min_area_source": "given" if "min_area_mm2" in params.model_fields_set else f"default, at least {MIN_AREA_CELLS:g} cells",
         "plane_fit_fallback_fraction_max": worst_fallback,
-        "grid_mm": cell, "grid_shape": [n_th, n_x], "smoothing_cells": params.smoothing_cells,
+        "grid_mm": cell, "grid_shape": [n_phi, n_x], "smoothing_cells": params.smoothing_cells,
         "dilate_cells": params.dilate_cells, "peak_fit_radius_mm": params.peak_fit_radius_mm,
         "sharp_edge_angle_deg": params.sharp_edge_angle_deg, "sharp_edge_margin_mm": margin,
         "false_feature_max_height_mm": params.false_feature_max_height_mm,
@@ -1047,5 +1096,5 @@ def identify(
         registration[key] = np.asarray(registration[key])
     registration["poses"] = poses.sources
     return Inspection(defects=doc["defects"], cloud=cloud, registration=registration, thresholds=doc["thresholds"],
-                      grid=_grid(out["grid"]), defect_points=list(out["defect_points"]), suppressed=doc["suppressed"],
+                      deviation_map=_deviation_map(out["deviation_map"]), defect_points=list(out["defect_points"]), suppressed=doc["suppressed"],
                       warnings=notes + doc["warnings"], source=source, timings=timings)

@@ -1,5 +1,5 @@
 """Simulated robotic milling: the robot follows a robot-frame path with its true errors and its
-compliance, and the stock (a :class:`~cvrepair_rs._native.HeightField`) loses what the cutter
+compliance, and the stock (a :class:`~cvrepair_rs._native.Stock`) loses what the cutter
 really sweeps.
 
 Frames and units follow CONVENTIONS: mm, rad, ``T_a_b`` maps b to a; R robot, T table, S stage,
@@ -15,7 +15,7 @@ Compliance model (see docs/repair_loop.md for the derivation)
 -------------------------------------------------------------
 A milling cut is described by its chip section: axial depth ``a_p`` (along the tool axis) and
 radial engagement ``a_e`` (across the feed), both measured on the stock by
-``HeightField.engagement``. With feed per tooth ``f_z``, ``z`` flutes and diameter ``D = 2R``:
+``Stock.engagement``. With feed per tooth ``f_z``, ``z`` flutes and diameter ``D = 2R``:
 
 - engagement angle ``phi_e = arccos(1 - 2 a_e / D)`` (a_e <= D) and mean chip thickness
   ``h_m = f_z (1 - cos phi_e) / phi_e``;
@@ -312,8 +312,8 @@ _AIR_BLOCK_ROWS = 16
 
 
 def _block_max(radii: np.ndarray) -> np.ndarray:
-    """Largest radius (mm) of each block of :data:`_AIR_BLOCK_ROWS` theta rows, per x column:
-    shape (ceil(n_theta / B), n_x)."""
+    """Largest radius (mm) of each block of :data:`_AIR_BLOCK_ROWS` phi rows, per x column:
+    shape (ceil(n_phi / B), n_x)."""
     n_t, n_x = radii.shape
     nb = -(-n_t // _AIR_BLOCK_ROWS)
     pad = np.full((nb * _AIR_BLOCK_ROWS, n_x), -np.inf)
@@ -322,11 +322,11 @@ def _block_max(radii: np.ndarray) -> np.ndarray:
 
 
 def _clear_of_stock(start: np.ndarray, end: np.ndarray, axis: np.ndarray, cutter: _native.Cutter,
-                    block_max: np.ndarray, n_theta: int, x_min: float, dx: float, margin_mm: float) -> bool:
+                    block_max: np.ndarray, n_phi: int, x_min: float, dx: float, margin_mm: float) -> bool:
     """True when the tool swept from tip ``start`` to ``end`` (part frame, mm; unit ``axis``
     +z_F) provably touches no ray of a stock whose radii are bounded by ``block_max``
     (:func:`_block_max` of radii at least as large as the stock's), so
-    :meth:`HeightField.engagement` would report no chip.
+    :meth:`Stock.engagement` would report no chip.
 
     The body (a ball end mill lies inside the flat one of length ``L' = max(L, 2R)``) is within
     ``{tip(t) + h a_up + q : t in [0, 1], h in [0, L'], q normal to the axis, |q| <= R}``. For
@@ -362,13 +362,13 @@ def _clear_of_stock(start: np.ndarray, end: np.ndarray, axis: np.ndarray, cutter
         ang = np.arctan2([lo[2], lo[2], hi[2], hi[2]], [lo[1], hi[1], lo[1], hi[1]])
         centre = math.atan2(float(n[2]), float(n[1]))
         rel = (ang - centre + math.pi) % (2 * math.pi) - math.pi
-        d_theta = 2 * math.pi / n_theta
-        j0 = int(math.floor((centre + rel.min()) / d_theta)) - 1
-        j1 = int(math.ceil((centre + rel.max()) / d_theta)) + 1
-        if j1 - j0 + 1 >= n_theta:
+        d_phi = 2 * math.pi / n_phi
+        j0 = int(math.floor((centre + rel.min()) / d_phi)) - 1
+        j1 = int(math.ceil((centre + rel.max()) / d_phi)) + 1
+        if j1 - j0 + 1 >= n_phi:
             blocks = np.arange(nb)
         else:
-            rows = np.arange(j0, j1 + 1) % n_theta
+            rows = np.arange(j0, j1 + 1) % n_phi
             blocks = np.unique(rows // _AIR_BLOCK_ROWS)
     r_max = float(block_max[blocks, cols].max()) if blocks.size == 1 else float(block_max[blocks][:, cols].max())
     return lower > r_max + margin_mm
@@ -385,13 +385,13 @@ def _check_pass(k: int, ps: RobotPass) -> None:
         raise InputError(f"pass {k}: theta_rad = {ps.theta_rad} is not finite")
 
 
-def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native.Cutter,
+def execute(passes: list[RobotPass], stock: _native.Stock, cutter: _native.Cutter,
             truth: MachineTruth, params: MillParams | None = None, *, skip_air: bool = True) -> MillResult:
     """Mill ``passes`` (robot frame) into ``stock`` (part frame) in place.
 
     Each pass's points go through the TRUE chain of ``truth`` to the part frame, are split into
     segments of ``segment_length_mm``, and each segment is cut in order where the tool really
-    is: its chip is measured on the current stock (``HeightField.engagement``), the compliance
+    is: its chip is measured on the current stock (``Stock.engagement``), the compliance
     model gives the static deflection, and the deflected segment is what is removed. Non-cutting passes (``cutting``
     False, e.g. rapid moves) are skipped.
 
@@ -406,7 +406,7 @@ def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native
     result = MillResult()
     radius = cutter.radius_mm
     block_max = _block_max(stock.radii) if skip_air else None
-    n_theta = stock.n_theta
+    n_phi = stock.n_phi
     x_min, dx = stock.x_range[0], stock.dx
     # Each segment keeps one tool axis, so its swept volume is exact up to the ramp pieces'
     # micrometre over-cut (docs/repair_loop.md): keep twice that clear.
@@ -439,7 +439,7 @@ def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native
         prev_da = prev_dl = 0.0
         for i in range(n):
             seg_len = float(np.linalg.norm(e[i] - s[i]))
-            if block_max is not None and _clear_of_stock(s[i] + shift, e[i] + shift, a[i], cutter, block_max, n_theta,
+            if block_max is not None and _clear_of_stock(s[i] + shift, e[i] + shift, a[i], cutter, block_max, n_phi,
                                                          x_min, dx, margin):
                 # No chip: no deflection, nothing removed (what engagement would lead to below).
                 shift = -a[i] * 0.0
@@ -450,7 +450,7 @@ def execute(passes: list[RobotPass], stock: _native.HeightField, cutter: _native
             if eng["rays_cut"] and seg_len > 1e-9:
                 # The cut rays' extent plus one ray pitch at the surface: each ray stands for a
                 # strip one pitch wide, so the bare extent is short by a pitch on average.
-                pitch = (float(np.hypot(s[i, 1], s[i, 2])) + eng["depth_max_mm"]) * stock.d_theta
+                pitch = (float(np.hypot(s[i, 1], s[i, 2])) + eng["depth_max_mm"]) * stock.d_phi
                 width = min(max(eng["lateral_max_mm"] - eng["lateral_min_mm"], 0.0) + pitch, 2.0 * radius)
                 if width > 1e-9:
                     depth = min(eng["volume_mm3"] / (seg_len * width), eng["depth_max_mm"])
@@ -495,7 +495,7 @@ class LineCut:
     profile_depth_mm: list[float] = field(default_factory=list, repr=False)
 
 
-def measure_line_cut(before: np.ndarray, after: np.ndarray, stock: _native.HeightField, x_mm: float,
+def measure_line_cut(before: np.ndarray, after: np.ndarray, stock: _native.Stock, x_mm: float,
                      lateral_dir: np.ndarray, min_depth_mm: float = 0.02) -> tuple[float, float]:
     """Width and largest depth (mm) of the groove a cut left in the cross-section nearest
     ``x_mm``: the width is the extent, along the unit ``lateral_dir`` (normal to the tool axis
@@ -506,10 +506,10 @@ def measure_line_cut(before: np.ndarray, after: np.ndarray, stock: _native.Heigh
     cut = np.flatnonzero(d > min_depth_mm)
     if cut.size == 0:
         return 0.0, 0.0
-    th = stock.theta[cut]
-    lat = before[cut, i] * (np.cos(th) * lateral_dir[1] + np.sin(th) * lateral_dir[2])
+    phi = stock.phi[cut]
+    lat = before[cut, i] * (np.cos(phi) * lateral_dir[1] + np.sin(phi) * lateral_dir[2])
     # Each ray stands for a strip one pitch wide: add one pitch to the extent of the cut rays.
-    pitch = float(np.median(before[cut, i])) * stock.d_theta
+    pitch = float(np.median(before[cut, i])) * stock.d_phi
     return float(lat.max() - lat.min() + pitch), float(d.max())
 
 
@@ -567,7 +567,7 @@ def one_line_cut(designed_width_mm: float, designed_depth_mm: float,
                  params: MillParams | None = None, resolution_mm: float = 0.05) -> LineCut:
     """Simulate a one-line edge cut with :func:`execute` on the synthetic stock of
     :func:`paper_one_line_cut` (a 25 mm pipe with a 10 mm high block whose edge is the radial
-    plane theta = pi/2; the 12.7 mm flat end mill with a radial axis, ``designed_depth_mm``
+    plane phi = pi/2; the 12.7 mm flat end mill with a radial axis, ``designed_depth_mm``
     below the block's top, its axis ``R - designed_width_mm`` outside the edge so that
     ``designed_width_mm`` of it engages the block, 70 mm along x) and measure the groove on the
     height field (the simulator's truth). Widths and depths mm, force N."""
@@ -577,16 +577,16 @@ def one_line_cut(designed_width_mm: float, designed_depth_mm: float,
     if not (0 < designed_width_mm <= PAPER_CUTTER_RADIUS_MM and 0 < designed_depth_mm < top - r_pipe):
         raise InputError(f"one_line_cut: designed width {designed_width_mm} mm must be in (0, "
                          f"{PAPER_CUTTER_RADIUS_MM}] and depth {designed_depth_mm} mm in (0, {top - r_pipe})")
-    n_theta = int(round(2 * np.pi * top / resolution_mm))
+    n_phi = int(round(2 * np.pi * top / resolution_mm))
     n_x = int(round(80.0 / resolution_mm)) + 1
-    theta = np.arange(n_theta) * (2 * np.pi / n_theta)
+    phi = np.arange(n_phi) * (2 * np.pi / n_phi)
     x = np.linspace(-40.0, 40.0, n_x)
-    radii = np.full((n_theta, n_x), r_pipe)
-    block = (theta >= np.pi / 2 - 1e-12) & (theta <= np.pi / 2 + 0.6)
+    radii = np.full((n_phi, n_x), r_pipe)
+    block = (phi >= np.pi / 2 - 1e-12) & (phi <= np.pi / 2 + 0.6)
     radii[np.ix_(block, np.abs(x) <= 25.0)] = top
-    stock = _native.HeightField.from_radii(-40.0, 40.0, radii)
+    stock = _native.Stock.from_radii(-40.0, 40.0, radii)
     cutter = _native.Cutter("flat", PAPER_CUTTER_RADIUS_MM, 40.0)
-    # The block lies at y < 0 (theta beyond pi/2): a tool axis at y = R - W engages W of it.
+    # The block lies at y < 0 (phi beyond pi/2): a tool axis at y = R - W engages W of it.
     z_tip = top - designed_depth_mm
     y_axis = PAPER_CUTTER_RADIUS_MM - designed_width_mm
     tip = np.array([[-35.0, y_axis, z_tip], [35.0, y_axis, z_tip]])
@@ -598,8 +598,8 @@ def one_line_cut(designed_width_mm: float, designed_depth_mm: float,
     width, depth = measure_line_cut(before, after, stock, 0.0, np.array([0.0, 1.0, 0.0]))
     forces = res.passes[0].force_n
     i = int(round(40.0 / stock.dx))
-    near = np.abs(theta - np.pi / 2) < 0.4
-    lateral = -(before[near, i] * np.cos(theta[near]))  # distance into the block from its edge
+    near = np.abs(phi - np.pi / 2) < 0.4
+    lateral = -(before[near, i] * np.cos(phi[near]))  # distance into the block from its edge
     return LineCut(float(designed_width_mm), float(designed_depth_mm), width, depth,
                    float(np.median(forces[forces > 0])) if np.any(forces > 0) else 0.0,
                    lateral.tolist(), (before[near, i] - after[near, i]).tolist())
@@ -607,7 +607,7 @@ def one_line_cut(designed_width_mm: float, designed_depth_mm: float,
 
 def paper_one_line_cut(params: MillParams | None = None, resolution_mm: float = 0.05) -> LineCut:
     """Reproduce the paper's one-line cut on a synthetic stock: a 25 mm pipe with a 10 mm high
-    raised block (the clay defect) whose edge is the radial plane theta = pi/2; a 12.7 mm flat
+    raised block (the clay defect) whose edge is the radial plane phi = pi/2; a 12.7 mm flat
     end mill with a radial axis at the edge commanded 5 mm deep (so 6.35 mm = R of it engages the
     block), 60 mm along x. Returns the designed and achieved width and depth.
 

@@ -112,11 +112,6 @@ class PlanParams(BaseModel):
         return self.fz_mm * self.flutes * self.spindle_rpm / 60.0
 
 
-#: The planner's height field is the one of :mod:`cvrepair_rs.grid`; this is its constructor from
-#: ``(phi0, dphi, x0, dx, nominal_radius_mm, excess_mm)``, kept under the name earlier code used.
-HeightFieldInput = HeightField.from_arrays
-
-
 def height_field_from_points(
     points_P: np.ndarray,
     cad_mesh: Any,

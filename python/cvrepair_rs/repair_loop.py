@@ -88,10 +88,6 @@ class LoopParams(BaseModel):
 
 # ----------------------------------------------------------------------------- grids and fields
 
-#: The loop's grids are full-turn cylindrical grids of the part frame (``cvrepair_rs.grid``).
-Grid = CylGrid
-
-
 @dataclass
 class MeasuredField:
     """The measured excess above the CAD on a grid, and the noise it was judged against."""
@@ -115,7 +111,7 @@ def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
+def measure_field(grid: CylGrid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
                   cell_mm: float, tolerance_mm: float, smooth_cells: bool = True) -> MeasuredField:
     """Excess above nominal (mm) on ``grid`` from a measured cloud.
 
@@ -129,7 +125,7 @@ def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, re
     model of the stock for predicting chips)."""
     x1 = grid.x0 + grid.dx * (grid.n_x - 1)
     r_ref = float(np.median(np.hypot(points_P[:, 1], points_P[:, 2]))) if len(points_P) else 1.0
-    coarse = Grid.covering(grid.x0, x1, r_ref, cell_mm)
+    coarse = CylGrid.covering(grid.x0, x1, r_ref, cell_mm)
     med = fill_gaps(binned_median(coarse, points_P, deviation_mm))
     # The region on the coarse grid (nearest planning cell), and a ring of untouched surface.
     jj = np.rint(coarse.phi / grid.dphi).astype(int) % grid.n_phi
@@ -162,7 +158,7 @@ def measure_field(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, re
     return MeasuredField(np.where(e > thr, e, 0.0), sm, thr, noise, bias, residual)
 
 
-def region_from_defects(grid: Grid, defects: list[dict[str, Any]], margin_mm: float, radius_mm: float) -> np.ndarray:
+def region_from_defects(grid: CylGrid, defects: list[dict[str, Any]], margin_mm: float, radius_mm: float) -> np.ndarray:
     """Cells inside the (dilated) footprint of the excess defects: each defect's bounding box
     in the part frame, grown by ``margin_mm``, mapped to (phi, x) at ``radius_mm``."""
     region = np.zeros((grid.n_phi, grid.n_x), dtype=bool)
@@ -224,8 +220,8 @@ class StockTruth:
     grid, both in the part frame. Only the simulator and the tests read this; the loop itself
     sees the stock through rescans."""
 
-    stock: Any  # _native.HeightField
-    nominal: np.ndarray  # (n_theta, n_x) mm
+    stock: Any  # _native.Stock
+    nominal: np.ndarray  # (n_phi, n_x) mm
     initial_excess_mm3: float
     weights: np.ndarray  # (n_x,) trapezoid weights in x
 
@@ -247,9 +243,9 @@ class StockTruth:
 
         # Rays exactly in the end planes would graze the end faces: stay half a pitch inside.
         x_min, x_max = x_min + 0.5 * resolution_mm, x_max - 0.5 * resolution_mm
-        g = Grid.covering(x_min, x_max, r_max, resolution_mm)
-        stock = _native.HeightField.from_mesh(native(part_mesh), x_min, x_max, g.n_phi, g.n_x, 2.0 * r_max)
-        nominal = _native.HeightField.from_mesh(native(cad_mesh), x_min, x_max, g.n_phi, g.n_x, 2.0 * r_max).radii
+        g = CylGrid.covering(x_min, x_max, r_max, resolution_mm)
+        stock = _native.Stock.from_mesh(native(part_mesh), x_min, x_max, g.n_phi, g.n_x, 2.0 * r_max)
+        nominal = _native.Stock.from_mesh(native(cad_mesh), x_min, x_max, g.n_phi, g.n_x, 2.0 * r_max).radii
         w = np.ones(g.n_x)
         w[0] = w[-1] = 0.5
         t = StockTruth(stock, nominal, 0.0, w)
@@ -263,7 +259,7 @@ class StockTruth:
         r = self.stock.radii
         above = np.maximum(r, self.nominal)
         dv = 0.5 * (above**2 - self.nominal**2) * self.weights[None, :]
-        return float(dv.sum() * self.stock.d_theta * self.stock.dx)
+        return float(dv.sum() * self.stock.d_phi * self.stock.dx)
 
     def figures(self) -> dict[str, float]:
         """True remaining excess (max), gouge (max depth below nominal), removed fraction."""
@@ -272,12 +268,12 @@ class StockTruth:
         remaining = self.excess_volume_mm3()
         jg, ig = np.unravel_index(int(np.argmin(d)), d.shape)
         je, ie = np.unravel_index(int(np.argmax(d)), d.shape)
-        th, x = self.stock.theta, self.stock.x
+        phi, x = self.stock.phi, self.stock.x
         return {
             "true_max_excess_mm": float(max(d.max(), 0.0)),
-            "true_max_excess_at_x_phi": [float(x[ie]), float(th[je])],
+            "true_max_excess_at_x_phi": [float(x[ie]), float(phi[je])],
             "true_max_gouge_mm": float(max(-d.min(), 0.0)),
-            "true_max_gouge_at_x_phi": [float(x[ig]), float(th[jg])],
+            "true_max_gouge_at_x_phi": [float(x[ig]), float(phi[jg])],
             "true_remaining_excess_mm3": remaining,
             "true_removed_fraction": float(1.0 - remaining / self.initial_excess_mm3),
         }
@@ -288,7 +284,7 @@ class StockTruth:
 
         st = self.stock
         r_max = float(st.radii.max())
-        stride_t = max(1, int(round(step_mm / (r_max * st.d_theta))))
+        stride_t = max(1, int(round(step_mm / (r_max * st.d_phi))))
         stride_x = max(1, int(round(step_mm / st.dx)))
         v, f = st.to_mesh(stride_t, stride_x)
         return trimesh.Trimesh(v, f, process=False)
@@ -409,7 +405,7 @@ class Prediction:
     """The ideal cut of a plan into the loop's model of the measured stock. Segments are the
     pieces between consecutive points of each pass, numbered in cutting order."""
 
-    grid: Grid
+    grid: CylGrid
     radii_after: np.ndarray  # (n_phi, n_x) predicted surface radius, mm
     owner: np.ndarray  # (n_phi, n_x) global index of the segment that shaped the cell last, -1 none
     depth: np.ndarray  # (n_phi, n_x) radial depth that segment removed there, mm
@@ -436,7 +432,7 @@ class Prediction:
 ORDERING_LIFT_MM_PER_MM2 = 0.004
 
 
-def predict_cut(grid: Grid, radii_before: np.ndarray, passes: list[LoopPass], cutter: Any,
+def predict_cut(grid: CylGrid, radii_before: np.ndarray, passes: list[LoopPass], cutter: Any,
                 min_depth_mm: float = 0.001) -> Prediction:
     """Cut ``passes`` (part frame, exact transforms) segment by segment into a height field of
     ``radii_before`` on ``grid`` (mm) in one native call (``_native.predict_cut``, the
@@ -456,7 +452,7 @@ def predict_cut(grid: Grid, radii_before: np.ndarray, passes: list[LoopPass], cu
                       list(out["point_chip_mm2"]), out["lift_mm"])
 
 
-def _predict_cut_reference(grid: Grid, radii_before: np.ndarray, passes: list[LoopPass], cutter: Any,
+def _predict_cut_reference(grid: CylGrid, radii_before: np.ndarray, passes: list[LoopPass], cutter: Any,
                            min_depth_mm: float = 0.001) -> Prediction:
     """Cut ``passes`` (part frame, exact transforms) segment by segment into a height field of
     ``radii_before`` on ``grid``: the predicted surface, the segment that lowered each cell last
@@ -469,7 +465,7 @@ def _predict_cut_reference(grid: Grid, radii_before: np.ndarray, passes: list[Lo
     chip really cuts deeper, and the rescan there shows that line's under-cut, not the other's.
     The lift is subtracted again in :attr:`Prediction.lift` bookkeeping (``radii_after`` is the
     lifted surface; the loop adds the owner's lift back when it estimates the under-cut)."""
-    hf = _native.HeightField.from_radii(grid.x0, grid.x0 + grid.dx * (grid.n_x - 1), np.ascontiguousarray(radii_before))
+    hf = _native.Stock.from_radii(grid.x0, grid.x0 + grid.dx * (grid.n_x - 1), np.ascontiguousarray(radii_before))
     owner = np.full(radii_before.shape, -1, dtype=np.int64)
     depth = np.zeros(radii_before.shape)
     seg_pass: list[int] = []
@@ -581,7 +577,7 @@ class LoopResult:
 
 
 Measure = Callable[[Any], tuple[np.ndarray, np.ndarray]]
-Planner = Callable[[Grid, np.ndarray, np.ndarray], PlanOutcome]
+Planner = Callable[[CylGrid, np.ndarray, np.ndarray], PlanOutcome]
 Mill = Callable[[list[LoopPass], Any], list[Any]]
 Rescan = Callable[[], Any]
 
@@ -625,8 +621,8 @@ def densify(ps: LoopPass, max_len_mm: float) -> LoopPass:
                     interp(ps.feed_mm_min), ps.spindle_rpm)
 
 
-def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, nominal: Callable[[Grid], np.ndarray],
-             region: Callable[[Grid], np.ndarray], x_range: tuple[float, float], r_max: float,
+def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, nominal: Callable[[CylGrid], np.ndarray],
+             region: Callable[[CylGrid], np.ndarray], x_range: tuple[float, float], r_max: float,
              params: LoopParams | None = None, truth: StockTruth | None = None,
              first_measurement: tuple[np.ndarray, np.ndarray] | None = None,
              progress: Callable[[str], None] | None = None) -> LoopResult:
@@ -647,7 +643,7 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
     """
     p = params or LoopParams()
     say = progress or (lambda _msg: None)
-    grid0 = Grid.covering(x_range[0], x_range[1], r_max, p.plan_grid_mm)
+    grid0 = CylGrid.covering(x_range[0], x_range[1], r_max, p.plan_grid_mm)
     reg0 = region(grid0)
     if not reg0.any():
         raise InputError("repair loop: the repair region is empty (no excess defect to repair)")
@@ -659,7 +655,7 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
     shift = int(round((centre - math.pi) / grid0.dphi)) % grid0.n_phi
     grid = grid0.rolled(shift)
     nom, reg = np.roll(nominal(grid0), -shift, axis=0), np.roll(reg0, -shift, axis=0)
-    pgrid = Grid.covering(x_range[0], x_range[1], r_max, p.prediction_resolution_mm)
+    pgrid = CylGrid.covering(x_range[0], x_range[1], r_max, p.prediction_resolution_mm)
     pnom = nominal(pgrid)
     samples: list[tuple[float, float, float, int]] = []
     sample_iter: list[int] = []
@@ -845,7 +841,7 @@ def run_loop(*, rescan: Rescan, measure: Measure, planner: Planner, mill: Mill, 
                       [(*smp, it_of) for smp, it_of in zip(samples, sample_iter)])
 
 
-__all__ = ["LoopParams", "Grid", "StockTruth", "LoopPass", "PlanOutcome", "UndercutModel", "Prediction",
+__all__ = ["LoopParams", "StockTruth", "LoopPass", "PlanOutcome", "UndercutModel", "Prediction",
            "IterationRecord", "LoopResult", "run_loop", "predict_cut", "fit_undercut", "measure_field", "MeasuredField",
            "binned_median", "fill_gaps", "region_from_defects", "LoopGeometry", "loop_geometry"]
 

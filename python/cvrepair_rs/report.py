@@ -456,10 +456,10 @@ def fig_cut_section(truth: Any, loop: Any, x_mm: float, before_radii: Any) -> Fi
 
     st = truth.stock
     i = int(round((x_mm - st.x_range[0]) / st.dx))
-    th = st.theta
+    phi = st.phi
     fig, ax = plt.subplots(figsize=(8, 3.8))
     centre = np.argmax(before_radii[:, i] - truth.nominal[:, i])
-    rel = (th - th[centre] + np.pi) % (2 * np.pi) - np.pi
+    rel = (phi - phi[centre] + np.pi) % (2 * np.pi) - np.pi
     sel = np.abs(rel) < 0.8
     order = np.argsort(rel[sel])
     r0 = truth.nominal[sel, i][order]
@@ -468,7 +468,7 @@ def fig_cut_section(truth: Any, loop: Any, x_mm: float, before_radii: Any) -> Fi
     pred = loop.last_prediction
     if pred is not None:
         ip = int(round((x_mm - pred.grid.x0) / pred.grid.dx))
-        pr = (pred.grid.phi - th[centre] + np.pi) % (2 * np.pi) - np.pi
+        pr = (pred.grid.phi - phi[centre] + np.pi) % (2 * np.pi) - np.pi
         ps = np.abs(pr) < 0.8
         o = np.argsort(pr[ps])
         rn = np.interp(pr[ps][o], rel[sel][order], r0)
@@ -476,7 +476,7 @@ def fig_cut_section(truth: Any, loop: Any, x_mm: float, before_radii: Any) -> Fi
     if loop.last_rescan_points_P is not None:
         p = loop.last_rescan_points_P
         near = np.abs(p[:, 0] - x_mm) < 0.6
-        pr = (np.arctan2(p[near, 2], p[near, 1]) - th[centre] + np.pi) % (2 * np.pi) - np.pi
+        pr = (np.arctan2(p[near, 2], p[near, 1]) - phi[centre] + np.pi) % (2 * np.pi) - np.pi
         keep = np.abs(pr) < 0.8
         ax.plot(np.degrees(pr[keep]), loop.last_rescan_deviation[near][keep], ".", ms=3, label="last rescan")
     ax.axhline(0.0, color="k", lw=0.8)

@@ -10,7 +10,7 @@ use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadonl
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use cvrepair::identify::{self as stage, segment::LateralSamples, Cad, DeviationGrid, IdentifyParams, ScanCloud};
+use cvrepair::identify::{self as stage, segment::LateralSamples, Cad, DeviationMap, IdentifyParams, ScanCloud};
 
 use crate::convert::{points_slice, transform};
 use crate::errors::{run_detached, CvRepairError, InputError};
@@ -33,18 +33,20 @@ fn segments_from(a: &PyReadonlyArray3<'_, f64>) -> PyResult<Vec<[[f64; 3]; 2]>> 
     Ok((0..s[0]).map(|e| [[v[[e, 0, 0]], v[[e, 0, 1]], v[[e, 0, 2]]], [v[[e, 1, 0]], v[[e, 1, 1]], v[[e, 1, 2]]]]).collect())
 }
 
-fn grid_dict<'py>(py: Python<'py>, g: DeviationGrid) -> PyResult<Bound<'py, PyDict>> {
-    let shape = (g.n_theta, g.n_x);
+/// The deviation map as a dict: `grid` the `(phi0, dphi, n_phi, x0, dx, n_x)` of its CylGrid
+/// (`cvrepair_rs.grid.CylGrid.from_native`), the per-cell fields as (n_phi, n_x) arrays.
+fn deviation_map_dict<'py>(py: Python<'py>, m: DeviationMap) -> PyResult<Bound<'py, PyDict>> {
+    let g = m.grid;
+    let shape = (g.n_phi, g.n_x);
     let err = |e: numpy::ndarray::ShapeError| CvRepairError::new_err(format!("internal shape error: {e}"));
     let d = PyDict::new(py);
-    d.set_item("theta_rad", g.theta_rad.into_pyarray(py))?;
-    d.set_item("x_mm", g.x_mm.into_pyarray(py))?;
-    d.set_item("count", Array2::from_shape_vec(shape, g.count).map_err(err)?.into_pyarray(py))?;
-    d.set_item("deviation_mm", Array2::from_shape_vec(shape, g.deviation_mm).map_err(err)?.into_pyarray(py))?;
-    d.set_item("smoothed_mm", Array2::from_shape_vec(shape, g.smoothed_mm).map_err(err)?.into_pyarray(py))?;
-    d.set_item("radius_mm", Array2::from_shape_vec(shape, g.radius_mm).map_err(err)?.into_pyarray(py))?;
-    d.set_item("label", Array2::from_shape_vec(shape, g.label).map_err(err)?.into_pyarray(py))?;
-    d.set_item("covered", Array2::from_shape_vec(shape, g.covered).map_err(err)?.into_pyarray(py))?;
+    d.set_item("grid", (g.phi0, g.dphi, g.n_phi, g.x0, g.dx, g.n_x))?;
+    d.set_item("count", Array2::from_shape_vec(shape, m.count).map_err(err)?.into_pyarray(py))?;
+    d.set_item("deviation_mm", Array2::from_shape_vec(shape, m.deviation_mm).map_err(err)?.into_pyarray(py))?;
+    d.set_item("smoothed_mm", Array2::from_shape_vec(shape, m.smoothed_mm).map_err(err)?.into_pyarray(py))?;
+    d.set_item("radius_mm", Array2::from_shape_vec(shape, m.radius_mm).map_err(err)?.into_pyarray(py))?;
+    d.set_item("label", Array2::from_shape_vec(shape, m.label).map_err(err)?.into_pyarray(py))?;
+    d.set_item("covered", Array2::from_shape_vec(shape, m.covered).map_err(err)?.into_pyarray(py))?;
     Ok(d)
 }
 
@@ -62,8 +64,9 @@ fn members_out<'py>(py: Python<'py>, members: Vec<Vec<u32>>) -> Vec<Bound<'py, P
 /// built with; `scan_noise_json` copied into `thresholds.scan_noise`.
 ///
 /// Returns a dict: `json` (defects, registration, thresholds, suppressed, warnings as in
-/// defects.json), `deviation` (N,) mm, `defect_points` (list of int64 index arrays), `grid`
-/// (theta_rad, x_mm, count, deviation_mm, smoothed_mm, radius_mm, label, covered),
+/// defects.json), `deviation` (N,) mm, `defect_points` (list of int64 index arrays),
+/// `deviation_map` (its CylGrid `grid` tuple; count, deviation_mm, smoothed_mm, radius_mm, label,
+/// covered per cell),
 /// `n_sign_unreliable`, `timings` (s per phase).
 #[pyfunction]
 #[pyo3(signature = (points, profile, index, station, mesh, sharp_edges, cad_name, params_json, prior, scan_noise_json=None))]
@@ -116,24 +119,24 @@ fn identify_stage<'py>(
     d.set_item("timings", timings)?;
     d.set_item("deviation", out.deviation.into_pyarray(py))?;
     d.set_item("defect_points", members_out(py, out.defect_points))?;
-    d.set_item("grid", grid_dict(py, out.grid)?)?;
+    d.set_item("deviation_map", deviation_map_dict(py, out.deviation_map)?)?;
     Ok(d)
 }
 
 /// The stage's segmentation on given lateral samples (`cvrepair::identify::segment`):
 /// `points` (N, 3) the registered cloud (P, mm); per lateral sample `lateral_index` (M,) int64
-/// into `points`, the closest CAD point's `theta` (rad, [0, 2 pi)), `x` (mm), `r` (mm) and the
+/// into `points`, the closest CAD point's azimuth `phi` (rad, [0, 2 pi)), `x` (mm), `r` (mm) and the
 /// point's deviation `dev` (mm); `n_usable` the points with a reliable sign; `spacing_mm`;
 /// `cell_mm` (None: 2 spacing unless the parameters give grid_mm); `sharp_edge_samples` (K, 3).
-/// Returns `json` (defects, suppressed, thresholds), `defect_points`, `grid` as `identify_stage`.
+/// Returns `json` (defects, suppressed, thresholds), `defect_points`, `deviation_map` as `identify_stage`.
 #[pyfunction]
-#[pyo3(signature = (points, lateral_index, theta, x, r, dev, n_usable, params_json, spacing_mm, cell_mm, sharp_edge_samples))]
+#[pyo3(signature = (points, lateral_index, phi, x, r, dev, n_usable, params_json, spacing_mm, cell_mm, sharp_edge_samples))]
 #[allow(clippy::too_many_arguments)]
 fn identify_segment<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
     lateral_index: PyReadonlyArray1<'py, i64>,
-    theta: PyReadonlyArray1<'py, f64>,
+    phi: PyReadonlyArray1<'py, f64>,
     x: PyReadonlyArray1<'py, f64>,
     r: PyReadonlyArray1<'py, f64>,
     dev: PyReadonlyArray1<'py, f64>,
@@ -156,14 +159,14 @@ fn identify_segment<'py>(
     }
     let lateral = LateralSamples {
         index: li.iter().map(|&v| v as u32).collect(),
-        theta: slice1(&theta, "theta")?.to_vec(),
+        phi: slice1(&phi, "phi")?.to_vec(),
         x: slice1(&x, "x")?.to_vec(),
         r: slice1(&r, "r")?.to_vec(),
         dev: slice1(&dev, "dev")?.to_vec(),
     };
     let n = lateral.index.len();
-    if lateral.theta.len() != n || lateral.x.len() != n || lateral.r.len() != n || lateral.dev.len() != n {
-        return Err(InputError::new_err("identify_segment: lateral_index, theta, x, r and dev must have one value per sample"));
+    if lateral.phi.len() != n || lateral.x.len() != n || lateral.r.len() != n || lateral.dev.len() != n {
+        return Err(InputError::new_err("identify_segment: lateral_index, phi, x, r and dev must have one value per sample"));
     }
     let mut seg = run_detached(py, "identify_segment", || {
         stage::segment::segment_turned(pts, lateral, n_usable, &params, spacing_mm, cell_mm, edges).map_err(cvrepair::Error::from)
@@ -172,7 +175,7 @@ fn identify_segment<'py>(
     let d = PyDict::new(py);
     d.set_item("json", doc.to_string())?;
     d.set_item("defect_points", members_out(py, std::mem::take(&mut seg.defect_points)))?;
-    d.set_item("grid", grid_dict(py, seg.grid)?)?;
+    d.set_item("deviation_map", deviation_map_dict(py, seg.deviation_map)?)?;
     Ok(d)
 }
 
@@ -193,7 +196,7 @@ fn scan_sampling<'py>(
     }
     let out = run_detached(py, "scan_sampling", || Ok(stage::sampling::scan_sampling(pts, p, i, s)))?;
     let d = PyDict::new(py);
-    d.set_item("step_theta_mm", out.step_theta_mm)?;
+    d.set_item("step_phi_mm", out.step_phi_mm)?;
     d.set_item("step_x_mm", out.step_x_mm)?;
     d.set_item("step_index_mm", out.step_index_mm)?;
     d.set_item("step_profile_mm", out.step_profile_mm)?;

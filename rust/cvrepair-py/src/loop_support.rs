@@ -107,9 +107,9 @@ impl PyRayMesh {
 
 /// The repair loop's predicted cut (`cvrepair::cut_prediction`): `passes` a list of (N, 3) tool
 /// tips (part frame, mm), `axes` (P, 3) one tool axis per pass, cut in order into the height
-/// field of `radii` ((n_theta, n_x) mm over [x_min_mm, x_max_mm]) with the cutter
+/// field of `radii` ((n_phi, n_x) mm over [x_min_mm, x_max_mm]) with the cutter
 /// (`kind`, `radius_mm`, `length_mm`). Returns a dict of numpy arrays: `radii_after`, `owner`
-/// (int64, -1 none), `depth` (n_theta, n_x); per segment `segment_pass`, `chip_mm2`,
+/// (int64, -1 none), `depth` (n_phi, n_x); per segment `segment_pass`, `chip_mm2`,
 /// `segment_x_mm`, `lift_mm`, `segment_start`, `segment_end`, `segment_axis` (S, 3); and
 /// `point_chip_mm2`, a list of (N,) arrays per pass.
 #[pyfunction]

@@ -55,10 +55,9 @@ impl PyCutter {
 
 /// The stock of a turned part as radii r(phi, x) on the full-turn cylindrical grid (part frame,
 /// mm, rad): rows are `phi_j = j * 2 pi / n_phi` (the part's azimuth, about +x_P from +y_P
-/// toward +z_P), columns `x_i = x_min + i * dx`. A ray's material is `0 <= rho <= r`. Also
-/// exported as `HeightField` (its former name).
+/// toward +z_P), columns `x_i = x_min + i * dx`. A ray's material is `0 <= rho <= r`.
 #[pyclass(name = "Stock", module = "cvrepair_rs._native")]
-pub struct PyHeightField {
+pub struct PyStock {
     inner: Stock,
 }
 
@@ -114,11 +113,11 @@ fn engagement_dict<'py>(py: Python<'py>, e: &cvrepair::dexel::Engagement) -> PyR
 }
 
 #[pymethods]
-impl PyHeightField {
+impl PyStock {
     /// A stock of constant radius `radius_mm` over `[x_min_mm, x_max_mm]` on n_phi x n_x rays.
     #[new]
     fn new(x_min_mm: f64, x_max_mm: f64, n_phi: usize, n_x: usize, radius_mm: f64) -> PyResult<Self> {
-        Ok(PyHeightField {
+        Ok(PyStock {
             inner: Stock::new(x_min_mm, x_max_mm, n_phi, n_x, radius_mm).map_err(crate::errors::to_py)?,
         })
     }
@@ -129,7 +128,7 @@ impl PyHeightField {
         let shape = radii.shape();
         let (nt, nx) = (shape[0], shape[1]);
         let v: Vec<f64> = radii.as_array().iter().cloned().collect();
-        Ok(PyHeightField { inner: Stock::from_radii(x_min_mm, x_max_mm, nt, nx, v).map_err(crate::errors::to_py)? })
+        Ok(PyStock { inner: Stock::from_radii(x_min_mm, x_max_mm, nt, nx, v).map_err(crate::errors::to_py)? })
     }
 
     /// Sample a part-frame mesh's outer surface: rays cast inward from `r_max_mm` (beyond the
@@ -148,22 +147,17 @@ impl PyHeightField {
         let inner = run_detached(py, "Stock.from_mesh", || {
             Stock::from_mesh(m, x_min_mm, x_max_mm, n_phi, n_x, r_max_mm)
         })?;
-        Ok(PyHeightField { inner })
+        Ok(PyStock { inner })
     }
 
     /// An independent copy.
     fn copy(&self) -> Self {
-        PyHeightField { inner: self.inner.clone() }
+        PyStock { inner: self.inner.clone() }
     }
 
     /// Number of phi rows.
     #[getter]
     fn n_phi(&self) -> usize {
-        self.inner.n_phi()
-    }
-    /// Deprecated name of `n_phi`.
-    #[getter]
-    fn n_theta(&self) -> usize {
         self.inner.n_phi()
     }
     /// Number of x columns.
@@ -174,11 +168,6 @@ impl PyHeightField {
     /// Angular pitch, rad.
     #[getter]
     fn d_phi(&self) -> f64 {
-        self.inner.d_phi()
-    }
-    /// Deprecated name of `d_phi`.
-    #[getter]
-    fn d_theta(&self) -> f64 {
         self.inner.d_phi()
     }
     /// Axial pitch, mm.
@@ -195,11 +184,6 @@ impl PyHeightField {
     #[getter]
     fn phi<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
         PyArray1::from_vec(py, (0..self.inner.n_phi()).map(|j| self.inner.phi(j)).collect())
-    }
-    /// Deprecated name of `phi` (the part's azimuth, not the stage angle).
-    #[getter]
-    fn theta<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        self.phi(py)
     }
     /// The grid of rays as `(phi0, dphi, n_phi, x0, dx, n_x)` (rad, mm), the form
     /// `cvrepair_rs.grid.CylGrid.from_native` takes.
@@ -317,7 +301,6 @@ impl PyHeightField {
 /// Register this domain's classes on the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyCutter>()?;
-    m.add_class::<PyHeightField>()?;
-    m.add("HeightField", m.getattr("Stock")?)?;
+    m.add_class::<PyStock>()?;
     Ok(())
 }

@@ -1,13 +1,14 @@
 //! Segmentation bindings: the unwrapped deviation map of a turned part (`cvrepair::segment`).
 //!
-//! Grids are (n_theta, n_x) numpy arrays (theta rad about +x of the part frame, x mm); points
-//! are given by their unwrapped coordinates. Heavy calls release the GIL.
+//! Fields are (n_phi, n_x) numpy arrays on a full-turn CylGrid (azimuth phi rad about +x of the
+//! part frame, x mm); points are given by their unwrapped coordinates. Heavy calls release the GIL.
 
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-use cvrepair::segment::{self as core, GridSpec, UnwrappedMap};
+use cvrepair::grid::CylGrid;
+use cvrepair::segment::{self as core, UnwrappedMap};
 
 use crate::errors::{run_detached, InputError};
 
@@ -29,10 +30,12 @@ fn grid_out<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, shape: (usize, u
         .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
 }
 
-/// Points binned on the unwrapped (theta, x) grid of a turned part.
+/// Points binned on the unwrapped (phi, x) grid of a turned part.
 ///
-/// `UnwrappedMap(theta (N,) rad in [0, 2 pi), x (N,) mm >= x0, dev (N,) mm, r (N,) mm, n_theta,
-/// n_x, x0_mm, dx_mm)`. Attributes `count`, `sum_dev`, `sum_r` ((n_theta, n_x) float64) and
+/// `UnwrappedMap(phi (N,) rad in [0, 2 pi), x (N,) mm, dev (N,) mm, r (N,) mm, grid)`, `grid` the
+/// `(phi0, dphi, n_phi, x0, dx, n_x)` of a full-turn CylGrid (cell centres; a point goes to the
+/// cell whose extent holds it, x not below `x0 - dx / 2`). Attributes `count`, `sum_dev`, `sum_r`
+/// ((n_phi, n_x) float64) and
 /// `cell` ((N,) flat cell index per point); methods `smooth`, `plane_heights`.
 #[pyclass(name = "UnwrappedMap", module = "cvrepair_rs._native", frozen)]
 pub struct PyUnwrappedMap {
@@ -42,27 +45,23 @@ pub struct PyUnwrappedMap {
 #[pymethods]
 impl PyUnwrappedMap {
     #[new]
-    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
-        theta: PyReadonlyArray1<'_, f64>,
+        phi: PyReadonlyArray1<'_, f64>,
         x: PyReadonlyArray1<'_, f64>,
         dev: PyReadonlyArray1<'_, f64>,
         r: PyReadonlyArray1<'_, f64>,
-        n_theta: usize,
-        n_x: usize,
-        x0_mm: f64,
-        dx_mm: f64,
+        grid: (f64, f64, usize, f64, f64, usize),
     ) -> PyResult<Self> {
-        let spec = GridSpec { n_theta, n_x, x0: x0_mm, dx: dx_mm };
-        let (t, xs, d, rr) = (slice1(&theta, "theta")?, slice1(&x, "x")?, slice1(&dev, "dev")?, slice1(&r, "r")?);
-        let inner = run_detached(py, "UnwrappedMap", || UnwrappedMap::new(spec, t, xs, d, rr))?;
+        let grid = CylGrid { phi0: grid.0, dphi: grid.1, n_phi: grid.2, x0: grid.3, dx: grid.4, n_x: grid.5 };
+        let (t, xs, d, rr) = (slice1(&phi, "phi")?, slice1(&x, "x")?, slice1(&dev, "dev")?, slice1(&r, "r")?);
+        let inner = run_detached(py, "UnwrappedMap", || UnwrappedMap::new(grid, t, xs, d, rr))?;
         Ok(PyUnwrappedMap { inner })
     }
 
     #[getter]
     fn shape(&self) -> (usize, usize) {
-        (self.inner.spec.n_theta, self.inner.spec.n_x)
+        (self.inner.grid.n_phi, self.inner.grid.n_x)
     }
 
     #[getter]
@@ -85,8 +84,8 @@ impl PyUnwrappedMap {
         self.inner.cell.clone().into_pyarray(py)
     }
 
-    /// Gaussian smoothing (sigma in cells; periodic in theta, zero-padded in x) of a
-    /// (n_theta, n_x) float64 field.
+    /// Gaussian smoothing (sigma in cells; periodic in phi, zero-padded in x) of a
+    /// (n_phi, n_x) float64 field.
     fn smooth<'py>(&self, py: Python<'py>, values: PyReadonlyArray2<'py, f64>, sigma_cells: f64) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let v = grid_in(&values, self.shape(), "values")?;
         let out = run_detached(py, "smooth", || self.inner.smooth(v, sigma_cells))?;
@@ -94,7 +93,7 @@ impl PyUnwrappedMap {
     }
 
     /// Height (mm) at the centre of each cell of `cells` ((n,) flat indices) from a plane fitted
-    /// to the raw points of its 3 x 3 neighbourhood (`s = r_ref dtheta`, `u = dx`); `fallback`
+    /// to the raw points of its 3 x 3 neighbourhood (`s = r_ref dphi`, `u = dx`); `fallback`
     /// (n,) where fewer than 4 points are there.
     fn plane_heights<'py>(
         &self,
@@ -114,8 +113,8 @@ impl PyUnwrappedMap {
     }
 }
 
-/// 8-connected components of a (n_theta, n_x) bool mask, periodic in theta: a list of (n, 2)
-/// int64 arrays of (i_theta, i_x) cell indices.
+/// 8-connected components of a (n_phi, n_x) bool mask, periodic in phi: a list of (n, 2)
+/// int64 arrays of (i_phi, i_x) cell indices.
 #[pyfunction]
 fn grid_components<'py>(py: Python<'py>, mask: PyReadonlyArray2<'py, bool>) -> PyResult<Vec<Bound<'py, PyArray2<i64>>>> {
     let s = mask.shape();
@@ -132,7 +131,7 @@ fn grid_components<'py>(py: Python<'py>, mask: PyReadonlyArray2<'py, bool>) -> P
         .collect()
 }
 
-/// Grow a (n_theta, n_x) bool `region` by `steps` 8-neighbour rings (periodic in theta) into
+/// Grow a (n_phi, n_x) bool `region` by `steps` 8-neighbour rings (periodic in phi) into
 /// cells where `free` is True.
 #[pyfunction]
 fn grid_dilate<'py>(

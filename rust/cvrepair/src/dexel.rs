@@ -894,14 +894,14 @@ mod tests {
         Stock::new(-20.0, 20.0, nt, nx, R0).unwrap()
     }
 
-    /// A line along +x at theta = pi/2 (tool pointing down -z... i.e. toward the axis from +z).
+    /// A line along +x at phi = pi/2 (tool pointing down -z... i.e. toward the axis from +z).
     fn line_at(depth: f64, x0: f64, x1: f64) -> Move {
         let tip_r = R0 - depth;
         Move { start: [x0, 0.0, tip_r], end: [x1, 0.0, tip_r], axis_start: [0.0, 0.0, -1.0], axis_end: [0.0, 0.0, -1.0] }
     }
 
-    fn row_of(f: &Stock, theta: f64) -> usize {
-        ((theta / f.d_phi()).round() as usize) % f.n_phi()
+    fn row_of(f: &Stock, phi: f64) -> usize {
+        ((phi / f.d_phi()).round() as usize) % f.n_phi()
     }
 
     #[test]

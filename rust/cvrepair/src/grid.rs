@@ -89,6 +89,23 @@ impl CylGrid {
         CylGrid { phi0: self.phi0 + shift as f64 * self.dphi, ..*self }
     }
 
+    /// The full-turn grid of `n_phi` rows whose cells start at `phi = 0` (centres at
+    /// `(j + 1/2) 2 pi / n_phi`) and `n_x` columns of `dx` mm whose first cell starts at
+    /// `x_start` (centres at `x_start + (i + 1/2) dx`): cells binned from their lower edges.
+    pub fn full_turn_cells(n_phi: usize, x_start: f64, dx: f64, n_x: usize) -> Self {
+        let dphi = TAU / n_phi.max(1) as f64;
+        CylGrid { phi0: 0.5 * dphi, dphi, n_phi, x0: x_start + 0.5 * dx, dx, n_x }
+    }
+
+    /// Flat index of the cell whose extent (centre +- half a spacing) holds `(phi, x)` (rad, mm);
+    /// values beyond the first or last row or column go to that row or column.
+    #[inline]
+    pub fn cell_containing(&self, phi: f64, x: f64) -> usize {
+        let j = ((phi - (self.phi0 - 0.5 * self.dphi)) / self.dphi).floor().clamp(0.0, (self.n_phi - 1) as f64);
+        let i = ((x - (self.x0 - 0.5 * self.dx)) / self.dx).floor().clamp(0.0, (self.n_x - 1) as f64);
+        self.idx(j as usize, i as usize)
+    }
+
     /// Check the grid: at least 2 x 2 cells, finite positive spacings, at most a full turn.
     pub fn validate(&self) -> Result<()> {
         if self.n_phi < 2 || self.n_x < 2 {

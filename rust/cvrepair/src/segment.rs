@@ -1,19 +1,19 @@
 //! The numerical core of defect segmentation on the unwrapped surface of a turned part.
 //!
 //! A turned part's lateral surface is unwrapped about its centre line (+x of the part frame P,
-//! CONVENTIONS): a point maps to `(theta, x)`, `theta = atan2(z, y)` in `[0, 2 pi)` rad and `x`
-//! in mm, and is binned on a regular grid ([`GridSpec`]) that is periodic in `theta`. On that
+//! CONVENTIONS): a point maps to `(phi, x)`, the azimuth `phi = atan2(z, y)` in `[0, 2 pi)` rad and `x`
+//! in mm, and is binned on the full-turn [`CylGrid`] (periodic in `phi`). On that
 //! grid this module provides what the Python stage (`cvrepair_rs.identify.segment_turned`) needs
 //! per point cloud, each the exact counterpart of a NumPy reference kept there:
 //! - [`UnwrappedMap::new`]: per-cell point counts and sums of deviation and radius, and the
 //!   points grouped by cell;
-//! - [`UnwrappedMap::smooth`]: separable Gaussian smoothing (periodic in theta, zero-padded in x);
-//! - [`components`]: 8-connected components of a cell mask, periodic in theta;
+//! - [`UnwrappedMap::smooth`]: separable Gaussian smoothing (periodic in phi, zero-padded in x);
+//! - [`components`]: 8-connected components of a cell mask, periodic in phi;
 //! - [`dilate`]: growth of a region by rings of 8-neighbours into allowed cells;
 //! - [`UnwrappedMap::plane_heights`]: the height at each cell centre of a plane fitted to the raw
 //!   points of its 3 x 3 neighbourhood (why a plane and not the cell mean: see the method's docs).
 //!
-//! Grids are row-major `(n_theta, n_x)`: cell `(i, j)` is index `i * n_x + j`.
+//! Fields are row-major `(n_phi, n_x)`: cell `(i, j)` is index `i * n_x + j`.
 
 use std::collections::VecDeque;
 use std::f64::consts::PI;
@@ -22,66 +22,31 @@ use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::grid::CylGrid;
 
-/// The unwrapped grid: `n_theta` cells of `2 pi / n_theta` rad from theta = 0, and `n_x` cells of
-/// `dx` mm from `x0` mm.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GridSpec {
-    /// Cells around the part (theta).
-    pub n_theta: usize,
-    /// Cells along the part axis (x).
-    pub n_x: usize,
-    /// x of the grid's first cell edge, mm.
-    pub x0: f64,
-    /// Cell size along x, mm.
-    pub dx: f64,
-}
-
-impl GridSpec {
-    /// Cell size along theta, rad.
-    pub fn dtheta(&self) -> f64 {
-        2.0 * PI / self.n_theta as f64
+/// Check that `grid` can bin an unwrapped surface: at least one cell each way, rows spanning the
+/// full turn (the smoothing, components and dilation wrap around), finite origin and `dx > 0`.
+fn check_grid(grid: &CylGrid) -> Result<()> {
+    if grid.n_phi < 1 || grid.n_x < 1 {
+        return Err(Error::input(format!("grid of {} x {} cells; expected at least 1 x 1", grid.n_phi, grid.n_x)));
     }
-
-    /// Number of cells.
-    pub fn len(&self) -> usize {
-        self.n_theta * self.n_x
+    if !(grid.dx.is_finite() && grid.dx > 0.0 && grid.x0.is_finite() && grid.phi0.is_finite()) {
+        return Err(Error::input(format!("grid x0 = {} mm, dx = {} mm; expected finite values, dx > 0", grid.x0, grid.dx)));
     }
-
-    /// Whether the grid has no cell.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
+    if !grid.periodic() {
+        return Err(Error::input(format!(
+            "grid of {} rows of {} rad; expected rows spanning the full turn (n_phi dphi = 2 pi)",
+            grid.n_phi, grid.dphi
+        )));
     }
-
-    /// Centre of cell row `i` (rad) and column `j` (mm).
-    pub fn centre(&self, i: usize, j: usize) -> (f64, f64) {
-        ((i as f64 + 0.5) * self.dtheta(), self.x0 + (j as f64 + 0.5) * self.dx)
-    }
-
-    /// Flat index of the cell holding `(theta, x)`; `theta` in `[0, 2 pi)`, `x >= x0`. Values on
-    /// or past the last edge go to the last cell.
-    pub fn cell_of(&self, theta: f64, x: f64) -> usize {
-        let i = ((theta / self.dtheta()) as usize).min(self.n_theta - 1);
-        let j = (((x - self.x0) / self.dx) as usize).min(self.n_x - 1);
-        i * self.n_x + j
-    }
-
-    fn check(&self) -> Result<()> {
-        if self.n_theta < 1 || self.n_x < 1 {
-            return Err(Error::input(format!("grid of {} x {} cells; expected at least 1 x 1", self.n_theta, self.n_x)));
-        }
-        if !(self.dx.is_finite() && self.dx > 0.0 && self.x0.is_finite()) {
-            return Err(Error::input(format!("grid x0 = {} mm, dx = {} mm; expected finite values, dx > 0", self.x0, self.dx)));
-        }
-        Ok(())
-    }
+    Ok(())
 }
 
 /// Points binned on an unwrapped grid: per-cell sums and the points grouped by cell.
 #[derive(Debug, Clone)]
 pub struct UnwrappedMap {
-    /// The grid the points are binned on.
-    pub spec: GridSpec,
+    /// The grid the points are binned on (each to the cell whose extent holds it).
+    pub grid: CylGrid,
     /// Per point: its flat cell index.
     pub cell: Vec<u32>,
     /// Point indices grouped by cell (ascending cell, input order inside a cell).
@@ -94,47 +59,51 @@ pub struct UnwrappedMap {
     pub sum_dev: Vec<f64>,
     /// Per cell: sum of the points' radii, mm.
     pub sum_r: Vec<f64>,
-    theta: Vec<f64>,
+    phi: Vec<f64>,
     x: Vec<f64>,
     dev: Vec<f64>,
 }
 
 impl UnwrappedMap {
-    /// Bin points given by their unwrapped coordinates `theta` (rad, `[0, 2 pi)`), `x` (mm, at
-    /// least `spec.x0`), signed deviation `dev` (mm) and radius `r` (mm, for the per-cell mean
-    /// radius). Errors: arrays of different lengths, non-finite values, theta outside
-    /// `[0, 2 pi]`, x below `x0`, more than 2^32 points or cells.
-    pub fn new(spec: GridSpec, theta: &[f64], x: &[f64], dev: &[f64], r: &[f64]) -> Result<Self> {
-        Self::from_parts(spec, theta.to_vec(), x.to_vec(), dev.to_vec(), r)
+    /// Bin points given by their unwrapped coordinates `phi` (azimuth, rad, `[0, 2 pi)`), `x`
+    /// (mm, not below the first cell's lower edge `grid.x0 - grid.dx / 2`), signed deviation
+    /// `dev` (mm) and radius `r` (mm, for the per-cell mean radius) on the full-turn `grid`.
+    /// Errors: arrays of different lengths, non-finite values, phi outside `[0, 2 pi]`, x below
+    /// the grid, more than 2^32 points or cells.
+    pub fn new(grid: CylGrid, phi: &[f64], x: &[f64], dev: &[f64], r: &[f64]) -> Result<Self> {
+        Self::from_parts(grid, phi.to_vec(), x.to_vec(), dev.to_vec(), r)
     }
 
     /// [`UnwrappedMap::new`] taking ownership of the per-point arrays it keeps (no copies of
     /// the cloud's coordinates).
-    pub fn from_parts(spec: GridSpec, theta: Vec<f64>, x: Vec<f64>, dev: Vec<f64>, r: &[f64]) -> Result<Self> {
-        spec.check()?;
-        let n = theta.len();
+    pub fn from_parts(grid: CylGrid, phi: Vec<f64>, x: Vec<f64>, dev: Vec<f64>, r: &[f64]) -> Result<Self> {
+        check_grid(&grid)?;
+        let n = phi.len();
         if x.len() != n || dev.len() != n || r.len() != n {
             return Err(Error::input(format!(
-                "unwrapped map: theta has {n} values, x {}, dev {}, r {}; expected one of each per point",
+                "unwrapped map: phi has {n} values, x {}, dev {}, r {}; expected one of each per point",
                 x.len(),
                 dev.len(),
                 r.len()
             )));
         }
-        if n > u32::MAX as usize || spec.len() > u32::MAX as usize {
-            return Err(Error::input(format!("unwrapped map: {n} points on {} cells; at most 2^32 of each", spec.len())));
+        if n > u32::MAX as usize || grid.len() > u32::MAX as usize {
+            return Err(Error::input(format!("unwrapped map: {n} points on {} cells; at most 2^32 of each", grid.len())));
         }
-        for (name, v) in [("theta", &theta[..]), ("x", &x[..]), ("dev", &dev[..]), ("r", r)] {
+        for (name, v) in [("phi", &phi[..]), ("x", &x[..]), ("dev", &dev[..]), ("r", r)] {
             crate::error::ensure_finite(v, name)?;
         }
-        if let Some(k) = theta.iter().position(|t| !(*t >= 0.0 && *t <= 2.0 * PI)) {
-            return Err(Error::input(format!("unwrapped map: theta[{k}] = {} rad; expected 0 <= theta < 2 pi", theta[k])));
+        if let Some(k) = phi.iter().position(|t| !(*t >= 0.0 && *t <= 2.0 * PI)) {
+            return Err(Error::input(format!("unwrapped map: phi[{k}] = {} rad; expected 0 <= phi < 2 pi", phi[k])));
         }
-        if let Some(k) = x.iter().position(|v| *v < spec.x0) {
-            return Err(Error::input(format!("unwrapped map: x[{k}] = {} mm lies below the grid start {} mm", x[k], spec.x0)));
+        // The lower edge is recomputed from the first centre, so it may lie an ulp off the
+        // smallest x the caller built the grid from: a relative 1e-9 cell is allowed.
+        let x_start = grid.x0 - 0.5 * grid.dx;
+        if let Some(k) = x.iter().position(|v| *v < x_start - 1e-9 * grid.dx) {
+            return Err(Error::input(format!("unwrapped map: x[{k}] = {} mm lies below the grid start {} mm", x[k], x_start)));
         }
-        let cell: Vec<u32> = theta.par_iter().zip(x.par_iter()).map(|(t, v)| spec.cell_of(*t, *v) as u32).collect();
-        let nc = spec.len();
+        let cell: Vec<u32> = phi.par_iter().zip(x.par_iter()).map(|(t, v)| grid.cell_containing(*t, *v) as u32).collect();
+        let nc = grid.len();
         let mut count = vec![0.0; nc];
         let mut sum_dev = vec![0.0; nc];
         let mut sum_r = vec![0.0; nc];
@@ -155,12 +124,12 @@ impl UnwrappedMap {
             order[fill[c as usize]] = k as u32;
             fill[c as usize] += 1;
         }
-        Ok(UnwrappedMap { spec, cell, order, starts, count, sum_dev, sum_r, theta, x, dev })
+        Ok(UnwrappedMap { grid, cell, order, starts, count, sum_dev, sum_r, phi, x, dev })
     }
 
     /// Per point: its azimuth, rad.
-    pub fn theta(&self) -> &[f64] {
-        &self.theta
+    pub fn phi(&self) -> &[f64] {
+        &self.phi
     }
 
     /// Per point: its axial position, mm.
@@ -173,12 +142,12 @@ impl UnwrappedMap {
         &self.dev
     }
 
-    /// Separable Gaussian smoothing of a per-cell field (row-major `(n_theta, n_x)`) with standard
+    /// Separable Gaussian smoothing of a per-cell field (row-major `(n_phi, n_x)`) with standard
     /// deviation `sigma_cells` cells, truncated at `ceil(3 sigma)` and normalised to unit sum:
-    /// periodic along theta, zero-padded along x (cells beyond the scanned length count as
+    /// periodic along phi, zero-padded along x (cells beyond the scanned length count as
     /// empty). `sigma_cells <= 0` returns the field unchanged.
     pub fn smooth(&self, values: &[f64], sigma_cells: f64) -> Result<Vec<f64>> {
-        let (n0, n1) = (self.spec.n_theta, self.spec.n_x);
+        let (n0, n1) = (self.grid.n_phi, self.grid.n_x);
         if values.len() != n0 * n1 {
             return Err(Error::input(format!("smooth: {} values for a {n0} x {n1} grid", values.len())));
         }
@@ -187,7 +156,7 @@ impl UnwrappedMap {
         if r == 0 {
             return Ok(values.to_vec());
         }
-        // along theta (periodic)
+        // along phi (periodic)
         let mut tmp = vec![0.0; n0 * n1];
         tmp.par_chunks_mut(n1).enumerate().for_each(|(i, row)| {
             for (k, w) in kernel.iter().enumerate() {
@@ -218,7 +187,7 @@ impl UnwrappedMap {
 
     /// Height (mm) at the centre of each of `cells` (flat indices) from a least-squares plane
     /// `h = a + b s + c u` through the raw points of the cell's 3 x 3 neighbourhood, with
-    /// `s = r_ref * (theta - theta_c)` (wrapped to `(-pi, pi]`) and `u = x - x_c` in mm about the
+    /// `s = r_ref * (phi - phi_c)` (wrapped to `(-pi, pi]`) and `u = x - x_c` in mm about the
     /// cell centre: the value is `a`. A cell with fewer than 4 such points takes `fallback[k]`; a
     /// rank-deficient fit (all points on a line) takes their mean.
     ///
@@ -231,7 +200,7 @@ impl UnwrappedMap {
         if fallback.len() != cells.len() {
             return Err(Error::input(format!("plane_heights: {} fallbacks for {} cells", fallback.len(), cells.len())));
         }
-        let (n0, n1) = (self.spec.n_theta, self.spec.n_x);
+        let (n0, n1) = (self.grid.n_phi, self.grid.n_x);
         if let Some(c) = cells.iter().find(|c| **c >= n0 * n1) {
             return Err(Error::input(format!("plane_heights: cell {c} outside the {n0} x {n1} grid")));
         }
@@ -240,7 +209,7 @@ impl UnwrappedMap {
             .zip(fallback.par_iter())
             .map(|(&c, &fb)| {
                 let (i, j) = (c / n1, c % n1);
-                let (tc, xc) = self.spec.centre(i, j);
+                let (tc, xc) = (self.grid.phi(i), self.grid.x(j));
                 let mut ata = Matrix3::<f64>::zeros();
                 let mut atb = Vector3::<f64>::zeros();
                 let (mut m, mut sum) = (0usize, 0.0);
@@ -254,7 +223,7 @@ impl UnwrappedMap {
                         let f = a * n1 + b as usize;
                         for &k in &self.order[self.starts[f]..self.starts[f + 1]] {
                             let k = k as usize;
-                            let s = r_ref * ((self.theta[k] - tc + PI).rem_euclid(2.0 * PI) - PI);
+                            let s = r_ref * ((self.phi[k] - tc + PI).rem_euclid(2.0 * PI) - PI);
                             let u = self.x[k] - xc;
                             let row = Vector3::new(1.0, s, u);
                             ata += row * row.transpose();
@@ -296,7 +265,7 @@ pub fn gauss_kernel(sigma: f64) -> Vec<f64> {
 }
 
 /// Call `visit` with cell `c` itself and each of its 8 neighbours on the row-major `(n0, n1)`
-/// grid: rows (theta) wrap around, columns (x) stop at the grid's ends.
+/// grid: rows (phi) wrap around, columns (x) stop at the grid's ends.
 fn for_each_neighbour(c: usize, n0: usize, n1: usize, mut visit: impl FnMut(usize)) {
     let (i, j) = (c / n1, c % n1);
     for di in [n0 - 1, 0, 1] {
@@ -307,7 +276,7 @@ fn for_each_neighbour(c: usize, n0: usize, n1: usize, mut visit: impl FnMut(usiz
     }
 }
 
-/// 8-connected components of `mask` (row-major `(n0, n1)`, periodic along rows = theta), each as
+/// 8-connected components of `mask` (row-major `(n0, n1)`, periodic along rows = phi), each as
 /// the flat indices of its cells in breadth-first order from its first cell in row-major order.
 pub fn components(mask: &[bool], n0: usize, n1: usize) -> Result<Vec<Vec<usize>>> {
     if mask.len() != n0 * n1 {
@@ -337,7 +306,7 @@ pub fn components(mask: &[bool], n0: usize, n1: usize) -> Result<Vec<Vec<usize>>
     Ok(out)
 }
 
-/// Grow `region` by `steps` rings of 8-neighbours (periodic along theta), each ring only into
+/// Grow `region` by `steps` rings of 8-neighbours (periodic along phi), each ring only into
 /// cells where `free` is true; cells of `region` stay in it.
 pub fn dilate(region: &[bool], free: &[bool], n0: usize, n1: usize, steps: usize) -> Result<Vec<bool>> {
     if region.len() != n0 * n1 || free.len() != n0 * n1 {
@@ -373,13 +342,13 @@ pub fn dilate(region: &[bool], free: &[bool], n0: usize, n1: usize, steps: usize
 mod tests {
     use super::*;
 
-    fn spec() -> GridSpec {
-        GridSpec { n_theta: 40, n_x: 30, x0: 0.0, dx: 0.5 }
+    fn spec() -> CylGrid {
+        CylGrid::full_turn_cells(40, 0.0, 0.5, 30)
     }
 
     #[test]
     fn a_tilted_plane_is_recovered_at_the_cell_centre() {
-        // Points on h = 0.1 + 0.02 s - 0.03 u (s = r dtheta) at scattered positions: every
+        // Points on h = 0.1 + 0.02 s - 0.03 u (s = r dphi) at scattered positions: every
         // interior cell's plane height equals the plane at its centre, which a cell mean of
         // off-centre samples would miss.
         let g = spec();
@@ -394,10 +363,10 @@ mod tests {
         }
         let r = vec![r_ref; th.len()];
         let map = UnwrappedMap::new(g, &th, &x, &dev, &r).unwrap();
-        let cells: Vec<usize> = (0..g.len()).filter(|c| c / g.n_x > 0 && c / g.n_x < g.n_theta - 1 && c % g.n_x > 0 && c % g.n_x < g.n_x - 1).collect();
+        let cells: Vec<usize> = (0..g.len()).filter(|c| c / g.n_x > 0 && c / g.n_x < g.n_phi - 1 && c % g.n_x > 0 && c % g.n_x < g.n_x - 1).collect();
         let h = map.plane_heights(&cells, r_ref, &vec![f64::NAN; cells.len()]).unwrap();
         for (c, v) in cells.iter().zip(&h) {
-            let (tc, xc) = g.centre(c / g.n_x, c % g.n_x);
+            let (tc, xc) = (g.phi(c / g.n_x), g.x(c % g.n_x));
             let want = 0.1 + 0.02 * r_ref * tc - 0.03 * xc;
             assert!((v - want).abs() < 1e-9, "cell {c}: {v} vs {want}");
         }
@@ -406,11 +375,11 @@ mod tests {
     }
 
     #[test]
-    fn components_wrap_around_theta_and_use_diagonals() {
+    fn components_wrap_around_phi_and_use_diagonals() {
         let (n0, n1) = (6, 5);
         let mut m = vec![false; n0 * n1];
         m[2] = true; // (0, 2)
-        m[5 * n1 + 3] = true; // (5, 3): diagonal neighbour of (0, 2) across theta = 0
+        m[5 * n1 + 3] = true; // (5, 3): diagonal neighbour of (0, 2) across phi = 0
         m[3 * n1] = true; // (3, 0): alone
         let comps = components(&m, n0, n1).unwrap();
         assert_eq!(comps.len(), 2);
@@ -434,7 +403,7 @@ mod tests {
     }
 
     #[test]
-    fn smoothing_preserves_the_sum_along_theta_and_spreads_a_spike() {
+    fn smoothing_preserves_the_sum_along_phi_and_spreads_a_spike() {
         let g = spec();
         let map = UnwrappedMap::new(g, &[0.1], &[7.0], &[1.0], &[1.0]).unwrap();
         let mut v = vec![0.0; g.len()];
@@ -442,10 +411,10 @@ mod tests {
         let s = map.smooth(&v, 1.0).unwrap();
         let total: f64 = s.iter().sum();
         assert!((total - 1.0).abs() < 1e-12, "{total}");
-        // one row back across theta = 0, same column: the product of the taps at offsets 1 and 0
+        // one row back across phi = 0, same column: the product of the taps at offsets 1 and 0
         let k = gauss_kernel(1.0);
         let want = k[2] * k[3];
-        assert!((s[(g.n_theta - 1) * g.n_x + 15] - want).abs() < 1e-15, "{}", s[(g.n_theta - 1) * g.n_x + 15]);
+        assert!((s[(g.n_phi - 1) * g.n_x + 15] - want).abs() < 1e-15, "{}", s[(g.n_phi - 1) * g.n_x + 15]);
     }
 
     #[test]
@@ -454,6 +423,7 @@ mod tests {
         assert!(UnwrappedMap::new(g, &[7.0], &[1.0], &[0.0], &[1.0]).is_err());
         assert!(UnwrappedMap::new(g, &[1.0], &[-1.0], &[0.0], &[1.0]).is_err());
         assert!(UnwrappedMap::new(g, &[1.0], &[1.0], &[f64::NAN], &[1.0]).is_err());
-        assert!(UnwrappedMap::new(GridSpec { n_x: 0, ..g }, &[1.0], &[1.0], &[0.0], &[1.0]).is_err());
+        assert!(UnwrappedMap::new(CylGrid { n_x: 0, ..g }, &[1.0], &[1.0], &[0.0], &[1.0]).is_err());
+        assert!(UnwrappedMap::new(CylGrid { n_phi: 39, ..g }, &[1.0], &[1.0], &[0.0], &[1.0]).is_err(), "rows short of the full turn");
     }
 }

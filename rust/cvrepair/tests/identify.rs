@@ -159,7 +159,7 @@ fn a_bump_on_a_cylinder_is_found_registered_and_measured() {
     assert!((noise - NOISE).abs() < 0.1 * NOISE, "noise {noise}");
     // the JSON has defects.json's keys
     let json = serde_json::to_value(&found).unwrap();
-    for key in ["volume_mm3", "centroid_mm", "max_height_mm", "area_mm2", "peak_mm", "theta_range_rad", "point_cloud"] {
+    for key in ["volume_mm3", "centroid_mm", "max_height_mm", "area_mm2", "peak_mm", "phi_range_rad", "point_cloud"] {
         assert!(json["defects"][0].get(key).is_some(), "{key}");
     }
     assert!(json["registration"].get("T_stage_part0").is_some() && json["thresholds"].get("sampling_mm").is_some());

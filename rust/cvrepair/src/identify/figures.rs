@@ -1,5 +1,5 @@
 //! Defect figures that are not sums over cells: the peak height from a local quadratic, and
-//! the angular range of a region across theta = 0.
+//! the angular range of a region across phi = 0.
 
 use std::f64::consts::PI;
 
@@ -7,22 +7,22 @@ use nalgebra::{DMatrix, DVector, Matrix2, SymmetricEigen, Vector2};
 
 /// Extreme (a magnitude, `sign` +1 for a bump, -1 for a dent) of the quadratic
 /// `c0 + c1 s + c2 u + c3 s^2 + c4 s u + c5 u^2` fitted by least squares to the raw deviations
-/// `dev` (mm) of the points within `radius` (mm) of `peak = (theta, x)` on the unwrapped
-/// surface (`s = r (theta - theta_peak)` wrapped, `u = x - x_peak`).
+/// `dev` (mm) of the points within `radius` (mm) of `peak = (phi, x)` on the unwrapped
+/// surface (`s = r (phi - phi_peak)` wrapped, `u = x - x_peak`).
 ///
 /// Why a fit: a raw maximum is biased upward by the noise, a smoothed one downward. The value
 /// is the stationary point when the quadratic is definite with the right sign there and the
 /// point lies within the disc, else `c0`. With fewer than 12 points in the disc the raw extreme
 /// is returned; with none, NaN.
-pub fn peak_height(theta: &[f64], x: &[f64], dev: &[f64], r: f64, peak: (f64, f64), radius: f64, sign: f64) -> f64 {
+pub fn peak_height(phi: &[f64], x: &[f64], dev: &[f64], r: f64, peak: (f64, f64), radius: f64, sign: f64) -> f64 {
     let band = radius * (1.0 + 1e-9);
     let mut rows: Vec<(f64, f64, f64)> = Vec::new();
-    for k in 0..theta.len() {
+    for k in 0..phi.len() {
         let u = x[k] - peak.1;
         if u.abs() > band {
             continue;
         }
-        let s = r * ((theta[k] - peak.0 + PI).rem_euclid(2.0 * PI) - PI);
+        let s = r * ((phi[k] - peak.0 + PI).rem_euclid(2.0 * PI) - PI);
         if s * s + u * u <= radius * radius {
             rows.push((s, u, dev[k]));
         }
@@ -55,11 +55,11 @@ pub fn peak_height(theta: &[f64], x: &[f64], dev: &[f64], r: f64, peak: (f64, f6
     sign * value
 }
 
-/// `[start, end]` rad (end may exceed 2 pi) of the shortest arc holding every angle of `theta`
-/// (cell centres in `[0, 2 pi)`), widened by half a cell `dth` each side: the complement of the
-/// largest gap, so a region across theta = 0 gets a short range.
-pub fn circular_range(theta: &[f64], dth: f64) -> [f64; 2] {
-    let mut t = theta.to_vec();
+/// `[start, end]` rad (end may exceed 2 pi) of the shortest arc holding every angle of `phi`
+/// (cell centres in `[0, 2 pi)`), widened by half a cell `dphi` each side: the complement of the
+/// largest gap, so a region across phi = 0 gets a short range.
+pub fn circular_range(phi: &[f64], dphi: f64) -> [f64; 2] {
+    let mut t = phi.to_vec();
     t.sort_unstable_by(f64::total_cmp);
     t.dedup();
     let n = t.len();
@@ -74,7 +74,7 @@ pub fn circular_range(theta: &[f64], dth: f64) -> [f64; 2] {
     }
     let start = t[(k + 1) % n];
     let end = t[k] + if k + 1 < n { 2.0 * PI } else { 0.0 };
-    [start - dth / 2.0, end + dth / 2.0]
+    [start - dphi / 2.0, end + dphi / 2.0]
 }
 
 #[cfg(test)]

@@ -16,18 +16,18 @@
 //!    surface (positive outside: excess material), in chunks written into preallocated outputs:
 //!    the closest CAD point of a point is kept (as its unwrapped coordinates) only when it lies
 //!    on the lateral surface, the only place the segmentation looks.
-//! 4. **Segmentation** ([`segment`]) on the unwrapped (theta, x) grid of cell `grid_mm`: the
-//!    per-cell mean deviation smoothed by a normalised Gaussian (periodic in theta), its robust
+//! 4. **Segmentation** ([`segment`]) on the unwrapped (phi, x) grid ([`crate::grid::CylGrid`]) of cell `grid_mm`: the
+//!    per-cell mean deviation smoothed by a normalised Gaussian (periodic in phi), its robust
 //!    noise `sigma_map` (1.4826 MAD) setting the thresholds; a defect is an 8-connected region
-//!    (periodic in theta) of cells beyond `grow_k_sigma sigma_map` of one sign containing a cell
+//!    (periodic in phi) of cells beyond `grow_k_sigma sigma_map` of one sign containing a cell
 //!    beyond `k_sigma sigma_map` (hysteresis), dilated by `dilate_cells` so the fringe of a smooth
 //!    defect is integrated too.
 //! 5. **Figures**: from *unsmoothed* cell heights (a plane fitted to the raw points of each
 //!    cell's 3 x 3 neighbourhood, evaluated at the centre; a defect with more than
 //!    [`params::MAX_FALLBACK_FRACTION`] of its cells without a plane is refused): the volume
-//!    `V = sum ((r + h)^2 - r^2) / 2 dtheta dx` between the nominal radius `r` and the measured
+//!    `V = sum ((r + h)^2 - r^2) / 2 dphi dx` between the nominal radius `r` and the measured
 //!    surface (the exact volume element of a radial height field), its centroid from the same
-//!    cylindrical moments, the footprint `sum r dtheta dx`, and the height from a quadratic fit
+//!    cylindrical moments, the footprint `sum r dphi dx`, and the height from a quadratic fit
 //!    of the raw points around the smoothed peak ([`figures::peak_height`]).
 //! 6. **False features at sharp edges**: a region is suppressed only when most of its points lie
 //!    within `sharp_edge_margin_mm` of a sharp CAD edge ([`edges`]) *and* it is lower than
@@ -65,7 +65,7 @@ use rayon::prelude::*;
 
 pub use error::IdentifyError;
 pub use params::{IcpSettings, IdentifyParams};
-pub use result::{Defect, DeviationGrid, HeldDirection, Identification, RegistrationSummary, Suppressed, Thresholds};
+pub use result::{Defect, DeviationMap, HeldDirection, Identification, RegistrationSummary, Suppressed, Thresholds};
 pub use sampling::Sampling;
 
 use crate::icp::{self, MeshTarget, StopReason};
@@ -278,7 +278,7 @@ pub fn identify(
         deviation,
         n_sign_unreliable: n_unreliable,
         defect_points: seg.defect_points,
-        grid: seg.grid,
+        deviation_map: seg.deviation_map,
         timings_s,
     })
 }

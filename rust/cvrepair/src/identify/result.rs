@@ -4,6 +4,7 @@
 use serde::Serialize;
 
 use super::sampling::Sampling;
+use crate::grid::CylGrid;
 
 /// One defect (part frame P, mm), as in `defects.json`'s `defects` list.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -31,7 +32,7 @@ pub struct Defect {
     /// The peak on the measured surface, mm.
     pub peak_mm: [f64; 3],
     /// `[start, end]` rad of the shortest arc holding the region (end may exceed 2 pi).
-    pub theta_range_rad: [f64; 2],
+    pub phi_range_rad: [f64; 2],
     /// `[start, end]` mm along the axis.
     pub x_range_mm: [f64; 2],
     /// Fraction of the footprint's points within the sharp-edge margin.
@@ -89,7 +90,7 @@ pub struct SegmentThresholds {
     pub plane_fit_fallback_fraction_max: f64,
     /// Grid cell, mm.
     pub grid_mm: f64,
-    /// `[n_theta, n_x]`.
+    /// `[n_phi, n_x]`.
     pub grid_shape: [usize; 2],
     /// Smoothing sigma, cells.
     pub smoothing_cells: f64,
@@ -181,17 +182,13 @@ pub struct RegistrationSummary {
     pub final_max_distance_mm: f64,
 }
 
-/// The unwrapped deviation map (part frame P), row-major `(n_theta, n_x)`.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct DeviationGrid {
-    /// Cells around the axis.
-    pub n_theta: usize,
-    /// Cells along the axis.
-    pub n_x: usize,
-    /// Cell centres, rad (n_theta).
-    pub theta_rad: Vec<f64>,
-    /// Cell centres, mm (n_x).
-    pub x_mm: Vec<f64>,
+/// The unwrapped deviation map of a turned part on its [`CylGrid`] (part frame P): cell
+/// `(j, i)` is centred at azimuth `grid.phi(j)` (rad) and axial position `grid.x(i)` (mm); the
+/// per-cell fields are row-major `(n_phi, n_x)` (`k = j n_x + i`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviationMap {
+    /// The full-turn grid of cell centres.
+    pub grid: CylGrid,
     /// Points per cell.
     pub count: Vec<i32>,
     /// Raw mean deviation, mm (NaN where empty).
@@ -216,7 +213,7 @@ pub struct Segmentation {
     /// Regions not reported.
     pub suppressed: Vec<Suppressed>,
     /// The deviation map.
-    pub grid: DeviationGrid,
+    pub deviation_map: DeviationMap,
     /// Thresholds and grid.
     pub thresholds: SegmentThresholds,
 }
@@ -246,7 +243,7 @@ pub struct Identification {
     pub defect_points: Vec<Vec<u32>>,
     /// The deviation map.
     #[serde(skip)]
-    pub grid: DeviationGrid,
+    pub deviation_map: DeviationMap,
     /// Wall time of each phase, s: `sampling`, `register`, `deviation`, `segment`.
     #[serde(skip)]
     pub timings_s: Vec<(&'static str, f64)>,

@@ -10,9 +10,9 @@ use serde::Serialize;
 /// points of a profile and between the same point of consecutive profiles (same station).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Sampling {
-    /// Extent along theta (arc `r dtheta`) of one cell of the sampling lattice: the sum of the
+    /// Extent along the azimuth phi (arc `r dphi`) of one cell of the sampling lattice: the sum of the
     /// two steps' arc components.
-    pub step_theta_mm: f64,
+    pub step_phi_mm: f64,
     /// Extent along x of one lattice cell: the sum of the two steps' axial components.
     pub step_x_mm: f64,
     /// 3-D length of the step between consecutive points of a profile.
@@ -41,7 +41,7 @@ pub fn median(values: &mut [f64]) -> f64 {
 
 /// The sample steps of the scan `points` (part frame, axis +x, mm) with provenance `profile`,
 /// `index` (in the profile) and `station` per point: any axis-aligned rectangle at least
-/// `step_theta_mm` x `step_x_mm` holds a sample wherever it lies, so a grid cell no smaller
+/// `step_phi_mm` x `step_x_mm` holds a sample wherever it lies, so a grid cell no smaller
 /// never has to be empty. Zero for a step that never occurs (one profile, one point per profile).
 pub fn scan_sampling(points: &[[f64; 3]], profile: &[i32], index: &[i32], station: &[i32]) -> Sampling {
     let n = points.len();
@@ -92,7 +92,7 @@ pub fn scan_sampling(points: &[[f64; 3]], profile: &[i32], index: &[i32], statio
     let (s2, x2, l2) = steps(&order, &|a, b| {
         index[a] == index[b] && station[a] == station[b] && profile[b] as i64 - profile[a] as i64 == 1
     });
-    Sampling { step_theta_mm: s1 + s2, step_x_mm: x1 + x2, step_index_mm: l1, step_profile_mm: l2 }
+    Sampling { step_phi_mm: s1 + s2, step_x_mm: x1 + x2, step_index_mm: l1, step_profile_mm: l2 }
 }
 
 /// Point indices in ascending `(index, station)`, ties in input order (a stable counting sort);
@@ -132,7 +132,7 @@ fn counting_order(index: &[i32], station: &[i32]) -> Option<Vec<u32>> {
 /// scan (0.17 mm of arc between profiles, 1 mm between points) the nearest-neighbour spacing
 /// follows the fine axis and a 2 x spacing cell would leave most cells empty along the coarse one.
 pub fn grid_cell_from_sampling(spacing_mm: f64, sampling: &Sampling) -> f64 {
-    (2.0 * spacing_mm).max(sampling.step_theta_mm).max(sampling.step_x_mm)
+    (2.0 * spacing_mm).max(sampling.step_phi_mm).max(sampling.step_x_mm)
 }
 
 /// Neighbours for the scan's PCA normals so the neighbourhood spans about 1.5 steps of the
@@ -175,7 +175,7 @@ mod tests {
             }
         }
         let s = scan_sampling(&pts, &prof, &idx, &vec![0; pts.len()]);
-        assert!((s.step_theta_mm - 0.1).abs() < 1e-9 && (s.step_x_mm - 0.5).abs() < 1e-12, "{s:?}");
+        assert!((s.step_phi_mm - 0.1).abs() < 1e-9 && (s.step_x_mm - 0.5).abs() < 1e-12, "{s:?}");
         assert!((s.step_index_mm - 0.5).abs() < 1e-12 && (s.step_profile_mm - 0.1).abs() < 1e-4, "{s:?}");
         assert_eq!(grid_cell_from_sampling(0.1, &s), 0.5);
         assert_eq!(pca_neighbours_for_sampling(&s, 10), 36);

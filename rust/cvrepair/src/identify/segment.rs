@@ -1,5 +1,5 @@
 //! Segmentation of the signed deviation of a turned part into defects on its unwrapped
-//! (theta, x) grid, and the defects' figures. The grid primitives (binning, smoothing,
+//! (phi, x) grid ([`CylGrid`]), and the defects' figures. The grid primitives (binning, smoothing,
 //! components, dilation, plane heights) are [`crate::segment`]'s; this module holds the method
 //! (thresholds, hysteresis, fringe, figures, the false-feature and plane-fit guards).
 
@@ -9,21 +9,22 @@ use rayon::prelude::*;
 
 use super::figures::{circular_range, peak_height};
 use super::params::{IdentifyParams, DEFAULT_MIN_AREA_MM2, MAX_FALLBACK_FRACTION, MIN_AREA_CELLS};
-use super::result::{Defect, DeviationGrid, SegmentThresholds, Segmentation, Suppressed};
+use super::result::{Defect, DeviationMap, SegmentThresholds, Segmentation, Suppressed};
 use super::sampling::median;
 use super::IdentifyError;
 use crate::knn::KdTree;
-use crate::segment::{components, dilate, GridSpec, UnwrappedMap};
+use crate::grid::CylGrid;
+use crate::segment::{components, dilate, UnwrappedMap};
 
 /// The points of a cloud that lie on the lateral surface of the turned CAD part, by their
-/// closest CAD point: `index` into the cloud, that point's unwrapped `theta` (rad, `[0, 2 pi)`),
+/// closest CAD point: `index` into the cloud, that point's azimuth `phi` (rad, `[0, 2 pi)`),
 /// `x` (mm) and radius `r` (mm), and the point's signed deviation `dev` (mm).
 #[derive(Debug, Clone, Default)]
 pub struct LateralSamples {
     /// Index of each sample in the cloud.
     pub index: Vec<u32>,
-    /// Azimuth of the closest CAD point about +x, rad in `[0, 2 pi)`.
-    pub theta: Vec<f64>,
+    /// Azimuth of the closest CAD point about +x_P, rad in `[0, 2 pi)`.
+    pub phi: Vec<f64>,
     /// Axial position of the closest CAD point, mm.
     pub x: Vec<f64>,
     /// Distance of the closest CAD point from the axis, mm.
@@ -37,7 +38,7 @@ impl LateralSamples {
     pub fn with_capacity(n: usize) -> Self {
         LateralSamples {
             index: Vec::with_capacity(n),
-            theta: Vec::with_capacity(n),
+            phi: Vec::with_capacity(n),
             x: Vec::with_capacity(n),
             r: Vec::with_capacity(n),
             dev: Vec::with_capacity(n),
@@ -48,7 +49,7 @@ impl LateralSamples {
     /// (part frame, mm).
     pub fn push(&mut self, index: u32, closest: [f64; 3], dev: f64) {
         self.index.push(index);
-        self.theta.push(closest[2].atan2(closest[1]).rem_euclid(2.0 * PI));
+        self.phi.push(closest[2].atan2(closest[1]).rem_euclid(2.0 * PI));
         self.x.push(closest[0]);
         self.r.push(closest[1].hypot(closest[2]));
         self.dev.push(dev);
@@ -93,14 +94,14 @@ pub fn segment_turned(
     }
     let cell = params.grid_mm.or(cell_mm).unwrap_or(2.0 * spacing);
     let r_ref = median(&mut lateral.r.clone());
-    let n_th = ((2.0 * PI * r_ref / cell).ceil() as usize).max(8);
-    let dth = 2.0 * PI / n_th as f64;
+    let n_phi = ((2.0 * PI * r_ref / cell).ceil() as usize).max(8);
+    let dphi = 2.0 * PI / n_phi as f64;
     let (x0, x1) = lateral.x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
     let n_x = (((x1 - x0) / cell).ceil() as usize).max(1);
     let dx = if x1 > x0 { (x1 - x0) / n_x as f64 } else { cell };
-    let spec = GridSpec { n_theta: n_th, n_x, x0, dx };
-    let theta_c: Vec<f64> = (0..n_th).map(|i| (i as f64 + 0.5) * dth).collect();
-    let x_c: Vec<f64> = (0..n_x).map(|j| x0 + (j as f64 + 0.5) * dx).collect();
+    let grid = CylGrid::full_turn_cells(n_phi, x0, dx, n_x);
+    let phi_c: Vec<f64> = (0..n_phi).map(|j| grid.phi(j)).collect();
+    let x_c: Vec<f64> = (0..n_x).map(|i| grid.x(i)).collect();
     let sigma_pt = match params.noise_mm {
         Some(v) => v,
         None => {
@@ -110,10 +111,10 @@ pub fn segment_turned(
             1.4826 * median(&mut d)
         }
     };
-    let LateralSamples { index: idx_lat, theta, x, r, dev } = lateral;
-    let umap = UnwrappedMap::from_parts(spec, theta, x, dev, &r)?;
+    let LateralSamples { index: idx_lat, phi, x, r, dev } = lateral;
+    let umap = UnwrappedMap::from_parts(grid, phi, x, dev, &r)?;
     drop(r);
-    let nc = spec.len();
+    let nc = grid.len();
     let count = &umap.count;
     let has: Vec<bool> = count.iter().map(|c| *c > 0.0).collect();
     let mean_dev: Vec<f64> = (0..nc).map(|c| if has[c] { umap.sum_dev[c] / count[c] } else { f64::NAN }).collect();
@@ -135,15 +136,15 @@ pub fn segment_turned(
     let (seed_t, grow_t) = (params.k_sigma * sigma_map, params.grow_k_sigma * sigma_map);
     let min_area = match params.min_area_mm2 {
         Some(v) => v,
-        None => DEFAULT_MIN_AREA_MM2.max(MIN_AREA_CELLS * r_ref * dth * dx),
+        None => DEFAULT_MIN_AREA_MM2.max(MIN_AREA_CELLS * r_ref * dphi * dx),
     };
     // A cell carries a local plane when its 3 x 3 neighbourhood holds at least 4 points spread
-    // over at least two rows (theta) and two columns (x) of cells.
+    // over at least two rows (phi) and two columns (x) of cells.
     let no_plane = |c: usize| -> bool {
         let (i, j) = (c / n_x, c % n_x);
         let (mut total, mut rows, mut cols) = (0.0, 0usize, [false; 3]);
-        for di in [n_th - 1, 0, 1] {
-            let a = (i + di) % n_th;
+        for di in [n_phi - 1, 0, 1] {
+            let a = (i + di) % n_phi;
             let mut row_any = false;
             for (m, dj) in [-1i64, 0, 1].into_iter().enumerate() {
                 let b = j as i64 + dj;
@@ -186,11 +187,11 @@ pub fn segment_turned(
     let mut members: Vec<Vec<u32>> = Vec::new();
     let mut suppressed: Vec<Suppressed> = Vec::new();
     let mut worst_fallback: f64 = 0.0;
-    let cell_area = dth * dx;
+    let cell_area = dphi * dx;
     for (kind, sign) in [("excess", 1.0f64), ("missing", -1.0f64)] {
         let grow: Vec<bool> = smoothed.iter().map(|s| sign * s > grow_t).collect();
         let opposite: Vec<bool> = smoothed.iter().map(|s| -sign * s > grow_t).collect();
-        for comp in components(&grow, n_th, n_x)? {
+        for comp in components(&grow, n_phi, n_x)? {
             if !comp.iter().any(|&c| sign * smoothed[c] > seed_t) {
                 continue;
             }
@@ -200,7 +201,7 @@ pub fn segment_turned(
             }
             let core_area: f64 = (0..nc).filter(|&c| core[c]).map(|c| radius[c] * cell_area).sum();
             let free: Vec<bool> = (0..nc).map(|c| !taken[c] && !opposite[c]).collect();
-            let region = dilate(&core, &free, n_th, n_x, params.dilate_cells)?;
+            let region = dilate(&core, &free, n_phi, n_x, params.dilate_cells)?;
             let cells: Vec<usize> = (0..nc).filter(|&c| region[c]).collect();
             let pts_idx: Vec<u32> = {
                 let mut v: Vec<u32> = point_cell
@@ -237,8 +238,8 @@ pub fn segment_turned(
                 let (ti, xi) = (c / n_x, c % n_x);
                 vol += dv;
                 mx += x_c[xi] * dv;
-                my += theta_c[ti].cos() * m_r;
-                mz += theta_c[ti].sin() * m_r;
+                my += phi_c[ti].cos() * m_r;
+                mz += phi_c[ti].sin() * m_r;
             }
             if core_area < min_area || sign * vol <= 0.0 || pts_idx.is_empty() {
                 continue;
@@ -249,12 +250,12 @@ pub fn segment_turned(
                 _ => Some(c),
             });
             let k_peak = k_peak.unwrap_or(cells[0]);
-            let pk = (theta_c[k_peak / n_x], x_c[k_peak % n_x]);
+            let pk = (phi_c[k_peak / n_x], x_c[k_peak % n_x]);
             // The quadratic must see the cap of the defect only, not its flanks: the fit radius
             // is capped at 0.4 of the footprint's equivalent radius, but never below one grid
             // cell: a smaller disc around a cell centre can hold no sample at all.
             let fit_r = params.peak_fit_radius_mm.min(0.4 * (core_area / PI).sqrt()).max(cell);
-            let height = peak_height(umap.theta(), umap.x(), umap.dev(), radius[k_peak], pk, fit_r, sign);
+            let height = peak_height(umap.phi(), umap.x(), umap.dev(), radius[k_peak], pk, fit_r, sign);
             let frac_edge = near_edge_fraction(&core);
             if frac_edge >= 0.5 && height < params.false_feature_max_height_mm {
                 suppressed.push(Suppressed {
@@ -302,7 +303,7 @@ pub fn segment_turned(
                 t.dedup();
                 t.sort_unstable();
                 t.dedup();
-                t.into_iter().map(|i| theta_c[i]).collect()
+                t.into_iter().map(|i| phi_c[i]).collect()
             };
             let (xmin, xmax) = cells.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &c| {
                 (a.min(x_c[c % n_x]), b.max(x_c[c % n_x]))
@@ -319,7 +320,7 @@ pub fn segment_turned(
                 integration_area_mm2: area,
                 n_points: pts_idx.len(),
                 peak_mm: [pk.1, peak_r * pk.0.cos(), peak_r * pk.0.sin()],
-                theta_range_rad: circular_range(&rows, dth),
+                phi_range_rad: circular_range(&rows, dphi),
                 x_range_mm: [xmin - dx / 2.0, xmax + dx / 2.0],
                 near_sharp_edge_fraction: frac_edge,
                 point_cloud: format!("defect_{id:02}.ply"),
@@ -343,7 +344,7 @@ pub fn segment_turned(
         },
         plane_fit_fallback_fraction_max: worst_fallback,
         grid_mm: cell,
-        grid_shape: [n_th, n_x],
+        grid_shape: [n_phi, n_x],
         smoothing_cells: params.smoothing_cells,
         dilate_cells: params.dilate_cells,
         peak_fit_radius_mm: params.peak_fit_radius_mm,
@@ -353,11 +354,8 @@ pub fn segment_turned(
         n_points_segmented: n_lat,
         n_points_not_lateral: n_usable.saturating_sub(n_lat),
     };
-    let grid = DeviationGrid {
-        n_theta: n_th,
-        n_x,
-        theta_rad: theta_c,
-        x_mm: x_c,
+    let deviation_map = DeviationMap {
+        grid,
         count: umap.count.iter().map(|c| *c as i32).collect(),
         deviation_mm: mean_dev,
         smoothed_mm: smoothed,
@@ -365,7 +363,7 @@ pub fn segment_turned(
         label,
         covered,
     };
-    Ok(Segmentation { defects, defect_points: members, suppressed, grid, thresholds })
+    Ok(Segmentation { defects, defect_points: members, suppressed, deviation_map, thresholds })
 }
 
 /// Refuse a defect with a figure that is not finite ([`IdentifyError::NonFiniteFigure`]); in a
@@ -383,7 +381,7 @@ pub fn refuse_non_finite_figures(defects: &[Defect], suppressed: &mut [Suppresse
             ("area_mm2", d.area_mm2.is_finite()),
             ("integration_area_mm2", d.integration_area_mm2.is_finite()),
             ("peak_mm", all_finite(&d.peak_mm)),
-            ("theta_range_rad", all_finite(&d.theta_range_rad)),
+            ("phi_range_rad", all_finite(&d.phi_range_rad)),
             ("x_range_mm", all_finite(&d.x_range_mm)),
             ("near_sharp_edge_fraction", d.near_sharp_edge_fraction.is_finite()),
         ];
@@ -434,7 +432,7 @@ mod tests {
             integration_area_mm2: 6.0,
             n_points: 10,
             peak_mm: [1.0, 25.0 + height, 0.0],
-            theta_range_rad: [0.0, 0.1],
+            phi_range_rad: [0.0, 0.1],
             x_range_mm: [0.0, 1.0],
             near_sharp_edge_fraction: 0.0,
             point_cloud: "defect_01.ply".into(),
