@@ -1,8 +1,8 @@
 """Simulated workpieces: turned parts as triangle meshes in their own frame P, with exact truth.
 
 Every part is turned about +x_P, from x_P = 0 (chuck face) to ``length``; a surface point at
-angle ``theta`` (right-handed about +x_P, 0 along +y_P) and axial position x is
-``(x, r cos theta, r sin theta)``. Defects and holes are radial height fields ``r(theta, x)``
+angle ``phi`` (right-handed about +x_P, 0 along +y_P) and axial position x is
+``(x, r cos phi, r sin phi)``. Defects and holes are radial height fields ``r(phi, x)``
 over the nominal radius R, meshed on tensor grids refined where the geometry changes, so the
 mesh's faceting error stays far below the scanner's noise (numbers in docs/simulator.md).
 
@@ -66,17 +66,17 @@ def graded_samples(lo: float, hi: float, coarse: float, fine: float, bands: list
 
 def turned_mesh(
     radius: float,
-    thetas: np.ndarray,
+    phis: np.ndarray,
     xs: np.ndarray,
     dr: np.ndarray | None = None,
     inner_radius: float | None = None,
 ) -> tuple[trimesh.Trimesh, np.ndarray]:
     """Closed, outward-oriented mesh of a turned surface ``r = radius + dr[j, k]`` sampled at
-    ``thetas[j]`` (periodic, in [0, 2 pi)) and ``xs[k]``, capped by discs (solid) or annuli to
+    ``phis[j]`` (periodic, in [0, 2 pi)) and ``xs[k]``, capped by discs (solid) or annuli to
     the bore ``inner_radius`` (pipe). Returns the mesh and a (F,) bool mask of outer faces."""
-    n, m = len(thetas), len(xs)
+    n, m = len(phis), len(xs)
     r = np.full((n, m), float(radius)) if dr is None else radius + dr
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    c, s = np.cos(phis)[:, None], np.sin(phis)[:, None]
     outer = np.stack([np.broadcast_to(xs[None, :], (n, m)), r * c, r * s], axis=-1).reshape(-1, 3)
     idx = np.arange(n * m).reshape(n, m)
     a, b = idx[:, :-1], np.roll(idx, -1, axis=0)[:, :-1]
@@ -93,7 +93,7 @@ def turned_mesh(
         c0, cL = np.full(n, base), np.full(n, base + 1)
         faces += [np.stack([c0, o0n, o0], -1), np.stack([cL, oL, oLn], -1)]
     else:
-        ring = np.stack([np.zeros(n), inner_radius * np.cos(thetas), inner_radius * np.sin(thetas)], -1)
+        ring = np.stack([np.zeros(n), inner_radius * np.cos(phis), inner_radius * np.sin(phis)], -1)
         verts += [ring + [xs[0], 0, 0], ring + [xs[-1], 0, 0]]
         i0, iL = base + np.arange(n), base + n + np.arange(n)
         i0n, iLn = np.roll(i0, -1), np.roll(iL, -1)
@@ -109,12 +109,12 @@ def turned_mesh(
     return mesh, lateral
 
 
-def _bump(theta: np.ndarray, x: np.ndarray, R: float, centre: tuple[float, float], semi: tuple[float, float]) -> np.ndarray:
-    """(1 - q)^2 on the unwrapped surface, q = ((x-x0)/a)^2 + ((R dtheta)/b)^2 < 1: a smooth
+def _bump(phi: np.ndarray, x: np.ndarray, R: float, centre: tuple[float, float], semi: tuple[float, float]) -> np.ndarray:
+    """(1 - q)^2 on the unwrapped surface, q = ((x-x0)/a)^2 + ((R dphi)/b)^2 < 1: a smooth
     (C1) blob of unit height and elliptic footprint."""
-    x0, th0 = centre
+    x0, phi0 = centre
     a, b = semi
-    q = ((x - x0) / a) ** 2 + ((R * _wrap(theta - th0)) / b) ** 2
+    q = ((x - x0) / a) ** 2 + ((R * _wrap(phi - phi0)) / b) ** 2
     return np.where(q < 1.0, (1.0 - np.minimum(q, 1.0)) ** 2, 0.0)
 
 
@@ -122,27 +122,27 @@ def _defect_truth(kind: str, R: float, h: HeightField, centre: tuple[float, floa
     """Integrate the radial height field h (mm, + outward) over its footprint on a fine grid.
 
     The region between the nominal radius R and R + h has volume dV = |((R+h)^2 - R^2) / 2|
-    dtheta dx; the centroid integrates the cylindrical volume element. The volume also has the
+    dphi dx; the centroid integrates the cylindrical volume element. The volume also has the
     closed form pi a b (H/3 +- H^2/(10 R)) for the (1-q)^2 blob, used by the tests as a check.
     """
     a, b = semi
-    x0, th0 = centre
+    x0, phi0 = centre
     n = 1601
     xs = np.linspace(x0 - a, x0 + a, n)
-    dth = b / R
-    ths = np.linspace(th0 - dth, th0 + dth, n)
-    TH, X = np.meshgrid(ths, xs, indexing="ij")
-    H = h(TH, X)
+    dphi = b / R
+    phis_ = np.linspace(phi0 - dphi, phi0 + dphi, n)
+    PH, X = np.meshgrid(phis_, xs, indexing="ij")
+    H = h(PH, X)
     r_in, r_out = np.minimum(R, R + H), np.maximum(R, R + H)
     w = np.full(n, 1.0)
     w[0] = w[-1] = 0.5
-    W = np.outer(w, w) * (xs[1] - xs[0]) * (ths[1] - ths[0])  # trapezoid weights
+    W = np.outer(w, w) * (xs[1] - xs[0]) * (phis_[1] - phis_[0])  # trapezoid weights
     dV = (r_out**2 - r_in**2) / 2.0 * W
     V = dV.sum()
     m_r = (r_out**3 - r_in**3) / 3.0 * W  # integral of r * r dr
     cx = (X * dV).sum() / V
-    cy = (np.cos(TH) * m_r).sum() / V
-    cz = (np.sin(TH) * m_r).sum() / V
+    cy = (np.cos(PH) * m_r).sum() / V
+    cz = (np.sin(PH) * m_r).sum() / V
     return {
         "kind": kind,
         "centroid_P": np.array([cx, cy, cz]),
@@ -150,7 +150,7 @@ def _defect_truth(kind: str, R: float, h: HeightField, centre: tuple[float, floa
         "max_height_mm": float(peak),
         "area_mm2": float(np.pi * a * b),
         "volume_closed_form_mm3": float(np.pi * a * b * (peak / 3 + (1 if kind == "excess" else -1) * peak**2 / (10 * R))),
-        "centre_x_theta": (float(x0), float(th0)),
+        "centre_x_phi": (float(x0), float(phi0)),
         "semi_axes_mm": (float(a), float(b)),
     }
 
@@ -164,16 +164,16 @@ def standard_cylinder(cfg: PartsConfig) -> Part:
     (x_P = length - a, r = R) to (length, R - c): the axial datum a longitudinal scan locates
     (the CAD has it too; only the cylindrical faces are refined onto the exact cylinder)."""
     n = cfg.cylinder_sections
-    thetas = np.arange(n) * (2 * np.pi / n)
+    phis = np.arange(n) * (2 * np.pi / n)
     a, c = cfg.standard_chamfer_mm
     if a <= 0:
-        mesh, lateral = turned_mesh(cfg.radius_mm, thetas, np.array([0.0, cfg.length_mm]))
+        mesh, lateral = turned_mesh(cfg.radius_mm, phis, np.array([0.0, cfg.length_mm]))
     else:
         xs = np.array([0.0, cfg.length_mm - a, cfg.length_mm])
         dr = np.zeros((n, 3))
         dr[:, 2] = -c
-        mesh, outer = turned_mesh(cfg.radius_mm, thetas, xs, dr)
-        # outer faces come as two triangles per (theta, x-interval) cell, x-interval fastest:
+        mesh, outer = turned_mesh(cfg.radius_mm, phis, xs, dr)
+        # outer faces come as two triangles per (phi, x-interval) cell, x-interval fastest:
         # interval 0 is the cylinder, interval 1 the cone
         lateral = np.zeros_like(outer)
         cell_interval = np.tile(np.arange(2), 2 * n)
@@ -185,20 +185,20 @@ def _defect_part(cfg: PartsConfig, name: str, cad_file: str, kind: str, centre, 
     R, L = cfg.radius_mm, cfg.length_mm
     sign = 1.0 if kind == "excess" else -1.0
 
-    def h(theta: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return sign * peak * _bump(theta, x, R, centre, semi)
+    def h(phi: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return sign * peak * _bump(phi, x, R, centre, semi)
 
-    x0, th0 = centre
+    x0, phi0 = centre
     a, b = semi
-    coarse_th = 0.5 / R
-    th_band = (th0 - 1.05 * b / R, th0 + 1.05 * b / R)
-    bands = [(t % (2 * np.pi), t % (2 * np.pi) + (th_band[1] - th_band[0])) for t in [th_band[0]]]
-    thetas = graded_samples(0.0, 2 * np.pi, coarse_th, cfg.grid_mm / R, bands + [(bands[0][0] - 2 * np.pi, bands[0][1] - 2 * np.pi)])
-    thetas = thetas[thetas < 2 * np.pi - 1e-12]
+    coarse_phi = 0.5 / R
+    phi_band = (phi0 - 1.05 * b / R, phi0 + 1.05 * b / R)
+    bands = [(t % (2 * np.pi), t % (2 * np.pi) + (phi_band[1] - phi_band[0])) for t in [phi_band[0]]]
+    phis = graded_samples(0.0, 2 * np.pi, coarse_phi, cfg.grid_mm / R, bands + [(bands[0][0] - 2 * np.pi, bands[0][1] - 2 * np.pi)])
+    phis = phis[phis < 2 * np.pi - 1e-12]
     xs = graded_samples(0.0, L, 2.0, cfg.grid_mm, [(x0 - 1.05 * a, x0 + 1.05 * a)])
-    TH, X = np.meshgrid(thetas, xs, indexing="ij")
-    mesh, lateral = turned_mesh(R, thetas, xs, h(TH, X), inner_radius=inner)
-    cad, _ = turned_mesh(R, thetas, xs, None, inner_radius=inner)
+    PH, X = np.meshgrid(phis, xs, indexing="ij")
+    mesh, lateral = turned_mesh(R, phis, xs, h(PH, X), inner_radius=inner)
+    cad, _ = turned_mesh(R, phis, xs, None, inner_radius=inner)
     truth = _defect_truth(kind, R, h, centre, semi, peak)
     return Part(name, mesh, cad, cad_file, R, L, lateral_faces=None, defects=[truth])
 
@@ -216,10 +216,10 @@ def dent_part(cfg: PartsConfig) -> Part:
                         cfg.dent_depth_mm, None)
 
 
-#: Marker hole layout: 4 axial rows x 4 angles, (x mm, theta rad).
+#: Marker hole layout: 4 axial rows x 4 angles, (x mm, phi rad).
 def marker_layout(cfg: PartsConfig) -> np.ndarray:
-    """(16, 2) hole positions (x mm, theta rad) in P: rows at 20/40/60/80 % of the length,
-    at theta 0.2 + k pi/2, staggered per row by nothing (a tensor grid keeps the mesh small)."""
+    """(16, 2) hole positions (x mm, phi rad) in P: rows at 20/40/60/80 % of the length,
+    at phi 0.2 + k pi/2, staggered per row by nothing (a tensor grid keeps the mesh small)."""
     L = cfg.length_mm
     rows = np.array([0.2, 0.4, 0.6, 0.8]) * L
     angles = 0.2 + np.arange(4) * np.pi / 2
@@ -230,32 +230,32 @@ def marker_part(cfg: PartsConfig) -> Part:
     """The eye-to-hand marker part: a solid shaft with 16 flat-bottomed radial holes
     (``hole_diameter_mm``, ``hole_depth_mm`` below the surface at the hole axis).
 
-    A surface point (theta, x) lies in hole i when (x - x_i)^2 + R^2 sin^2(theta - theta_i) <
+    A surface point (phi, x) lies in hole i when (x - x_i)^2 + R^2 sin^2(phi - phi_i) <
     (d/2)^2 (distance to the hole axis); the floor is the plane at R - depth along the hole axis,
-    r = (R - depth) / cos(theta - theta_i). The CAD includes the holes (they are nominal)."""
+    r = (R - depth) / cos(phi - phi_i). The CAD includes the holes (they are nominal)."""
     R, L = cfg.radius_mm, cfg.length_mm
     rad = cfg.hole_diameter_mm / 2
     layout = marker_layout(cfg)
     margin = rad + 0.6
 
-    def h(theta: np.ndarray, x: np.ndarray) -> np.ndarray:
-        out = np.zeros(np.broadcast(theta, x).shape)
+    def h(phi: np.ndarray, x: np.ndarray) -> np.ndarray:
+        out = np.zeros(np.broadcast(phi, x).shape)
         for x0, t0 in layout:
-            dth = _wrap(theta - t0)
-            inside = ((x - x0) ** 2 + (R * np.sin(dth)) ** 2 < rad**2) & (np.cos(dth) > 0)
-            floor = (R - cfg.hole_depth_mm) / np.cos(np.where(inside, dth, 0.0)) - R
+            dphi = _wrap(phi - t0)
+            inside = ((x - x0) ** 2 + (R * np.sin(dphi)) ** 2 < rad**2) & (np.cos(dphi) > 0)
+            floor = (R - cfg.hole_depth_mm) / np.cos(np.where(inside, dphi, 0.0)) - R
             out = np.where(inside, floor, out)
         return out
 
-    th_bands = []
+    phi_bands = []
     for t0 in np.unique(layout[:, 1]):
         w = np.arcsin(min(1.0, margin / R))
-        th_bands.append((t0 - w, t0 + w))
-    thetas = graded_samples(0.0, 2 * np.pi, 0.5 / R, cfg.hole_grid_mm / R, th_bands)
-    thetas = thetas[thetas < 2 * np.pi - 1e-12]
+        phi_bands.append((t0 - w, t0 + w))
+    phis = graded_samples(0.0, 2 * np.pi, 0.5 / R, cfg.hole_grid_mm / R, phi_bands)
+    phis = phis[phis < 2 * np.pi - 1e-12]
     xs = graded_samples(0.0, L, 2.0, cfg.hole_grid_mm, [(x0 - margin, x0 + margin) for x0 in np.unique(layout[:, 0])])
-    TH, X = np.meshgrid(thetas, xs, indexing="ij")
-    mesh, _ = turned_mesh(R, thetas, xs, h(TH, X))
+    PH, X = np.meshgrid(phis, xs, indexing="ij")
+    mesh, _ = turned_mesh(R, phis, xs, h(PH, X))
     x0, t0 = layout[:, 0], layout[:, 1]
     centres = np.stack([x0, R * np.cos(t0), R * np.sin(t0)], -1)
     axes = np.stack([np.zeros_like(t0), np.cos(t0), np.sin(t0)], -1)
@@ -276,10 +276,10 @@ def stepped_shaft(cfg: PartsConfig) -> Part:
     starts = np.array([a for a, _ in STEPS] + [L])
     heights = np.array([h for _, h in STEPS])
     xs = np.unique(np.concatenate([np.linspace(0.0, L, int(L / 2) + 1)] + [[a - 1e-3, a + 1e-3] for a in starts[1:-1]]))
-    thetas = np.arange(int(np.ceil(2 * np.pi * R / 0.5))) * (2 * np.pi / int(np.ceil(2 * np.pi * R / 0.5)))
+    phis = np.arange(int(np.ceil(2 * np.pi * R / 0.5))) * (2 * np.pi / int(np.ceil(2 * np.pi * R / 0.5)))
     section = np.clip(np.searchsorted(starts, xs, side="right") - 1, 0, len(heights) - 1)
-    dr = np.broadcast_to(heights[section][None, :], (len(thetas), len(xs)))
-    mesh, _ = turned_mesh(R, thetas, xs, np.ascontiguousarray(dr))
+    dr = np.broadcast_to(heights[section][None, :], (len(phis), len(xs)))
+    mesh, _ = turned_mesh(R, phis, xs, np.ascontiguousarray(dr))
     return Part("stepped_shaft", mesh, mesh, "stepped_shaft.stl", R, L)
 
 

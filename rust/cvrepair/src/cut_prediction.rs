@@ -177,8 +177,8 @@ mod tests {
         assert!((out.chip_mm2[2] - first).abs() < 0.1, "{} vs {first}", out.chip_mm2[2]);
         assert!((out.chip_mm2[7] - second).abs() < 0.1, "{} vs {second}", out.chip_mm2[7]);
         let nx = 161;
-        let ray = |theta: f64, x: f64| ((theta / (std::f64::consts::TAU / 720.0)).round() as usize) * nx + ((x + 20.0) / 0.25).round() as usize;
-        // theta = atan2(z, y). Under the first line only (y = -2 mm): owned by pass 0; under both
+        let ray = |phi: f64, x: f64| ((phi / (std::f64::consts::TAU / 720.0)).round() as usize) * nx + ((x + 20.0) / 0.25).round() as usize;
+        // phi = atan2(z, y). Under the first line only (y = -2 mm): owned by pass 0; under both
         // (y = +1): pass 1.
         let under_first = ray(29.0f64.atan2(-2.0), 0.0);
         let under_both = ray(29.0f64.atan2(1.0), 0.0);

@@ -311,6 +311,21 @@ mod tests {
     }
 
     #[test]
+    fn cells_binned_from_their_edges_hold_their_centres() {
+        let g = CylGrid::full_turn_cells(8, -2.0, 0.5, 4);
+        assert!(g.periodic() && (g.phi(0) - TAU / 16.0).abs() < 1e-15 && (g.x(0) + 1.75).abs() < 1e-15);
+        for k in 0..g.len() {
+            let (j, i) = (k / g.n_x, k % g.n_x);
+            assert_eq!(g.cell_containing(g.phi(j), g.x(i)), k);
+            // just inside the lower edges still belongs to the cell
+            assert_eq!(g.cell_containing(j as f64 * g.dphi + 1e-12, -2.0 + i as f64 * 0.5 + 1e-12), k);
+        }
+        // beyond the first or last row or column: that row or column
+        assert_eq!(g.cell_containing(TAU, 100.0), g.len() - 1);
+        assert_eq!(g.cell_containing(-0.1, -5.0), 0);
+    }
+
+    #[test]
     fn bilinear_is_exact_on_a_plane() {
         let g = CylGrid { phi0: 0.5, dphi: 0.01, n_phi: 20, x0: -3.0, dx: 0.5, n_x: 13 };
         let v: Vec<f64> = (0..g.len()).map(|k| 2.0 * g.phi(k / g.n_x) - 0.3 * g.x(k % g.n_x)).collect();

@@ -12,7 +12,7 @@ use nalgebra::{Matrix4, Rotation3, Vector3};
 const R: f64 = 20.0;
 const L: f64 = 80.0;
 const BUMP_X: f64 = 40.0;
-const BUMP_THETA: f64 = 1.0;
+const BUMP_PHI: f64 = 1.0;
 const BUMP_RHO: f64 = 5.0;
 const BUMP_H: f64 = 1.0;
 const NOISE: f64 = 0.005;
@@ -41,7 +41,7 @@ fn cylinder(n: usize) -> Mesh {
     Mesh::new(&v, &f).unwrap()
 }
 
-/// Height of the bump at unwrapped offsets (s = R dtheta, u = dx) from its centre, mm.
+/// Height of the bump at unwrapped offsets (s = R dphi, u = dx) from its centre, mm.
 fn bump(s: f64, u: f64) -> f64 {
     let q = (s * s + u * u) / (BUMP_RHO * BUMP_RHO);
     if q < 1.0 {
@@ -63,7 +63,7 @@ fn truth() -> (f64, [f64; 3]) {
             if h == 0.0 {
                 continue;
             }
-            let th = BUMP_THETA + s / R;
+            let th = BUMP_PHI + s / R;
             let dth_dx = step / R * step;
             vol += ((R + h).powi(2) - R * R) / 2.0 * dth_dx;
             let m = ((R + h).powi(3) - R.powi(3)) / 3.0 * dth_dx;
@@ -97,7 +97,7 @@ fn scan(t_prior_true: &Matrix4<f64>) -> Scan {
         let th = 2.0 * PI * p as f64 / n_prof as f64;
         for i in 0..395 {
             let x = 0.6 + 0.2 * i as f64;
-            let ds = R * ((th - BUMP_THETA + PI).rem_euclid(2.0 * PI) - PI);
+            let ds = R * ((th - BUMP_PHI + PI).rem_euclid(2.0 * PI) - PI);
             let gauss = (-2.0 * uniform().max(1e-300).ln()).sqrt() * (2.0 * PI * uniform()).cos();
             let r = R + bump(ds, x - BUMP_X) + NOISE * gauss;
             let q = t_prior_true.transform_point(&nalgebra::Point3::new(x, r * th.cos(), r * th.sin()));
@@ -167,9 +167,18 @@ fn a_bump_on_a_cylinder_is_found_registered_and_measured() {
     // reach (3 sigma) and the dilation fringe
     let th = &found.thresholds.segment;
     let fringe = th.grid_mm * (th.dilate_cells as f64 + 3.0 * th.smoothing_cells + 1.0);
+    // the deviation map lies on the full-turn CylGrid of its cell centres: every lateral point is
+    // binned on it, and its cell at the bump's (phi, x) belongs to the defect
+    let map = &found.deviation_map;
+    let g = map.grid;
+    assert!(g.periodic() && (g.phi0 - 0.5 * g.dphi).abs() < 1e-15, "{g:?}");
+    assert_eq!([g.n_phi, g.n_x], th.grid_shape);
+    assert_eq!(map.count.iter().map(|&c| c as usize).sum::<usize>(), th.n_points_segmented);
+    assert_eq!(map.label[g.cell_containing(BUMP_PHI, BUMP_X)], 1);
+    assert_eq!(map.label[g.cell_containing(BUMP_PHI + PI, BUMP_X)], 0);
     for &i in &found.defect_points[0] {
         let p = s.points[i as usize];
-        let ds = R * ((p[2].atan2(p[1]) - BUMP_THETA + PI).rem_euclid(2.0 * PI) - PI);
+        let ds = R * ((p[2].atan2(p[1]) - BUMP_PHI + PI).rem_euclid(2.0 * PI) - PI);
         assert!(((p[0] - BUMP_X).powi(2) + ds * ds).sqrt() < BUMP_RHO + fringe, "point {p:?} far from the bump");
     }
 }
