@@ -21,6 +21,7 @@ import pytest
 from cvrepair_rs import _native
 from cvrepair_rs import mill as mill_mod
 from cvrepair_rs import repair_loop as rl
+from cvrepair_rs.grid import CylGrid
 
 
 def _bumped_stock(pitch_mm: float = 0.2) -> _native.Stock:
@@ -103,7 +104,7 @@ def test_the_air_test_never_clears_a_segment_that_cuts() -> None:
 
 
 def test_native_prediction_equals_the_reference() -> None:
-    grid = rl.Grid.covering(-30.0, 30.0, 29.0, 0.25)
+    grid = CylGrid.covering(-30.0, 30.0, 29.0, 0.25)
     base = _bumped_stock(0.25).radii
     assert base.shape == (grid.n_phi, grid.n_x)
     cutter = _native.Cutter("flat", 4.0, 20.0)
@@ -130,7 +131,7 @@ def test_native_prediction_equals_the_reference() -> None:
 def test_native_prediction_refuses_bad_input() -> None:
     from cvrepair_rs.errors import InputError
 
-    grid = rl.Grid.covering(-5.0, 5.0, 10.0, 0.5)
+    grid = CylGrid.covering(-5.0, 5.0, 10.0, 0.5)
     base = np.full((grid.n_phi, grid.n_x), 9.0)
     bad = rl.LoopPass(0, 0, False, 0.0, np.array([[0.0, 0.0, 9.0], [1.0, 0.0, 9.0]]), np.zeros(3),
                       np.zeros((2, 3)), np.zeros((2, 3)))

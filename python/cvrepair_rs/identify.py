@@ -164,7 +164,7 @@ class DeviationMap:
     (:class:`cvrepair_rs.grid.CylGrid`, part frame P): cell ``(j, i)`` is centred at azimuth
     ``grid.phi[j]`` (rad) and axial position ``grid.x[i]`` (mm). Per cell, (n_phi, n_x): ``count``,
     raw mean ``deviation_mm`` (NaN where empty), ``smoothed_mm``, nominal radius ``radius_mm`` and
-    defect ``label`` (0 = none, i = the i-phi defect); ``covered`` marks cells the smoothed map is
+    defect ``label`` (0 = none, i = the i-th defect); ``covered`` marks cells the smoothed map is
     defined on (data nearby). Written as ``deviation_grid.npz`` (:meth:`npz_arrays`), read back by
     :meth:`load`."""
 

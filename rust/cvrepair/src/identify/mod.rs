@@ -16,8 +16,9 @@
 //!    surface (positive outside: excess material), in chunks written into preallocated outputs:
 //!    the closest CAD point of a point is kept (as its unwrapped coordinates) only when it lies
 //!    on the lateral surface, the only place the segmentation looks.
-//! 4. **Segmentation** ([`segment`]) on the unwrapped (phi, x) grid ([`crate::grid::CylGrid`]) of cell `grid_mm`: the
-//!    per-cell mean deviation smoothed by a normalised Gaussian (periodic in phi), its robust
+//! 4. **Segmentation** ([`segment`]) on the unwrapped (phi, x) grid of cell `grid_mm` (a
+//!    full-turn [`crate::grid::CylGrid`], phi the part's azimuth about +x_P): the per-cell mean
+//!    deviation smoothed by a normalised Gaussian (periodic in phi), its robust
 //!    noise `sigma_map` (1.4826 MAD) setting the thresholds; a defect is an 8-connected region
 //!    (periodic in phi) of cells beyond `grow_k_sigma sigma_map` of one sign containing a cell
 //!    beyond `k_sigma sigma_map` (hysteresis), dilated by `dilate_cells` so the fringe of a smooth
