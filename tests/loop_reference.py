@@ -14,9 +14,6 @@ import numpy as np
 from cvrepair_rs.grid import CylGrid
 from cvrepair_rs.repair_loop import MeasuredField, UndercutModel
 
-Grid = CylGrid
-
-
 def binned_median(grid: CylGrid, points_P: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Median of ``values`` per cell of a full-turn ``grid`` (part-frame points, NaN where no
     point falls), (n_phi, n_x)."""
@@ -107,7 +104,7 @@ def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def measure_field_reference(grid: Grid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
+def measure_field_reference(grid: CylGrid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
                   cell_mm: float, tolerance_mm: float, smooth_cells: bool = True) -> MeasuredField:
     """Excess above nominal (mm) on ``grid`` from a measured cloud.
 
@@ -121,7 +118,7 @@ def measure_field_reference(grid: Grid, points_P: np.ndarray, deviation_mm: np.n
     model of the stock for predicting chips)."""
     x1 = grid.x0 + grid.dx * (grid.n_x - 1)
     r_ref = float(np.median(np.hypot(points_P[:, 1], points_P[:, 2]))) if len(points_P) else 1.0
-    coarse = Grid.covering(grid.x0, x1, r_ref, cell_mm)
+    coarse = CylGrid.covering(grid.x0, x1, r_ref, cell_mm)
     med = fill_gaps(binned_median(coarse, points_P, deviation_mm))
     # The region on the coarse grid (nearest planning cell), and a ring of untouched surface.
     jj = np.rint((coarse.phi - grid.phi0) / grid.dphi).astype(int) % grid.n_phi

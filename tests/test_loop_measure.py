@@ -14,6 +14,7 @@ import numpy as np
 
 from cvrepair_rs import _native
 from cvrepair_rs import repair_loop as rl
+from cvrepair_rs.grid import CylGrid
 
 from loop_reference import fit_undercut_reference, measure_field_reference
 
@@ -45,7 +46,7 @@ def test_trimmed_mean_reads_the_volume_of_a_scallop_texture_and_drops_spikes() -
     dev = _scallops(pts, 1.0, h) + rng.normal(0.0, 0.005, len(pts))
     spikes = rng.random(len(pts)) < 0.01
     dev[spikes] += rng.choice([-1.0, 1.0], spikes.sum()) * 2.0
-    grid = rl.Grid.covering(X0, X1, RADIUS, 3.0)
+    grid = CylGrid.covering(X0, X1, RADIUS, 3.0)
     stats = _native.binned_cell_stats(grid.as_native(), pts, dev)
     mean, med = stats["mean"], stats["median"]
     # A 3 mm cell holds whole scallop periods: the mean height is h / 3 = 0.010 mm.
@@ -66,7 +67,7 @@ def _bump(points_P: np.ndarray, x_c: float, phi_c: float, sigma_mm: float, heigh
 
 
 def test_residual_is_unbiased_and_its_standard_error_matches_its_scatter() -> None:
-    grid = rl.Grid.covering(X0, X1, RADIUS, 0.5)
+    grid = CylGrid.covering(X0, X1, RADIUS, 0.5)
     phi_c, x_c = 1.0, 30.0
     arc = RADIUS * np.angle(np.exp(1j * (grid.phi[:, None] - phi_c)))
     region = (np.abs(grid.x[None, :] - x_c) < 12.0) & (np.abs(arc) < 12.0)
@@ -104,7 +105,7 @@ def test_a_rolled_planning_grid_measures_the_same_residual() -> None:
     # A level that differs round the part (a registration tilt): a ring taken anywhere but
     # about the region reads another level.
     dev += 0.01 * np.cos(np.arctan2(pts[:, 2], pts[:, 1]) - phi_c)
-    grid0 = rl.Grid.covering(X0, X1, RADIUS, 0.5)
+    grid0 = CylGrid.covering(X0, X1, RADIUS, 0.5)
     arc = RADIUS * np.angle(np.exp(1j * (grid0.phi[:, None] - phi_c)))
     region0 = (np.abs(grid0.x[None, :] - x_c) < 12.0) & (np.abs(arc) < 12.0)
     f0 = rl.measure_field(grid0, pts, dev, region0, 1.5, 0.1)
@@ -129,7 +130,7 @@ def test_native_measurement_equals_the_numpy_reference() -> None:
     dev += 0.004 * np.cos(np.arctan2(pts[:, 2], pts[:, 1]))
     spikes = rng.random(len(pts)) < 0.005
     dev[spikes] += 1.5
-    grid = rl.Grid.covering(X0, X1, RADIUS, 0.5).rolled(57)
+    grid = CylGrid.covering(X0, X1, RADIUS, 0.5).rolled(57)
     arc = RADIUS * np.angle(np.exp(1j * (grid.phi[:, None] - 1.0)))
     region = (np.abs(grid.x[None, :] - 30.0) < 10.0) & (np.abs(arc) < 10.0)
     for smooth in (True, False):
