@@ -64,6 +64,18 @@ def test_prepared_cad_gives_the_same_inspection_and_is_built_once(lump):
     assert np.linalg.norm(np.asarray(d["centroid_mm"]) - scan.truth["defect_centroid_P"][0]) < 0.3
 
 
+def test_an_archive_path_gives_the_same_inspection_as_its_scan(lump, simulated):
+    """The CLI hands identify the archive's path (so the profiles are freed once reconstructed);
+    with the archive's nominal scanner pose, that path runs the calibration-dependent step the
+    explicit-pose calls above skip."""
+    stl, scan, _ = lump
+    path = simulated("clay_lump", seed=0) / "clay_lump.h5"
+    from_path = identify(path, None, stl, allow_nominal=True)
+    _assert_same(identify(scan, None, stl, allow_nominal=True), from_path)
+    assert from_path.source["mount"] == scan.mount and from_path.source["archive"] == str(path)
+    assert "intensity" not in from_path.cloud.scalars  # not read: the stage does not use it
+
+
 def test_pickled_prepared_cad_rebuilds_lazily_and_agrees(lump):
     stl, scan, poses = lump
     cad = PreparedCad.from_mesh(stl).prepare()
@@ -95,6 +107,27 @@ def test_content_hash_and_sharp_edges_do_not_depend_on_how_the_mesh_was_given(lu
     samples = by_path.sharp_edge_samples(30.0, 0.5)
     gaps = np.linalg.norm(np.diff(samples, axis=0), axis=1)
     assert np.median(gaps) <= 0.5 + 1e-9
+
+
+def test_native_sharp_edges_are_the_trimesh_reference_edges(lump):
+    """PreparedCad's edges come from the core; as a set they equal the trimesh reference's on
+    the pipe (both rims) and on a mesh with sharp edges at several angles (a hexagonal prism)."""
+    from cvrepair_rs.identify import _sharp_edge_segments
+
+    def as_set(seg):
+        return {tuple(sorted((tuple(np.round(a, 9)), tuple(np.round(b, 9))))) for a, b in seg}
+
+    stl, _, _ = lump
+    cad = PreparedCad.from_mesh(stl)
+    for angle in (30.0, 89.0, 91.0):
+        native, ref = cad.sharp_edge_segments(angle), _sharp_edge_segments(cad.vertices, cad.faces, angle)
+        assert native.shape == ref.shape and as_set(native) == as_set(ref), angle
+    prism = trimesh.creation.cylinder(radius=5.0, height=8.0, sections=6)
+    hexa = PreparedCad(prism.vertices, prism.faces)
+    for angle in (30.0, 59.0, 61.0, 89.0, 91.0):
+        native, ref = hexa.sharp_edge_segments(angle), _sharp_edge_segments(hexa.vertices, hexa.faces, angle)
+        assert as_set(native) == as_set(ref), angle
+    assert hexa.sharp_edge_segments(59.0).shape[0] == 18 and hexa.sharp_edge_segments(61.0).shape[0] == 12
 
 
 def test_bad_cad_arrays_are_refused_with_the_field_named():

@@ -919,7 +919,9 @@ class PreparedCad:
             with self._lock:
                 seg = self._segments.get(key)
                 if seg is None:
-                    seg = _sharp_edge_segments(self.vertices, self.faces, key)
+                    # the core's (cvrepair::identify::edges): the same edges as the trimesh
+                    # reference without importing trimesh (~75 MB resident in the CLI)
+                    seg = np.asarray(_native.sharp_edge_segments(self.mesh, key), dtype=np.float64).reshape(-1, 2, 3)
                     seg.flags.writeable = False
                     self._segments[key] = seg
         return seg
@@ -1001,7 +1003,7 @@ def identify(
 
     read_here = isinstance(scan, (str, os.PathLike))
     if read_here:
-        scan = archive.read_scan(scan)
+        scan = archive.read_scan(scan, load_intensity=False)  # the stage does not use it
         lap("read")
     cad = PreparedCad.from_mesh(cad_mesh)
     check_prepared(cad)
@@ -1024,6 +1026,7 @@ def identify(
     cloud = reconstruct(scan, frame="part", **poses.kwargs(), filters=FilterParams(), noise=noise)
     source = {"archive": str(scan.path) if scan.path else None, "part": scan.part_name, "mount": scan.mount,
               "cad_sha256": cad.sha256}
+    mount = scan.mount
     if read_here:
         del scan  # the profiles are in the cloud now; the archive's arrays need not stay resident
     lap("reconstruct")
@@ -1040,7 +1043,7 @@ def identify(
         timings[phase] = timings.get(phase, 0.0) + seconds
     doc = json.loads(out["json"])
     if T_table_laser is None:   # the calibration's axial std of this mount passes whole into each centroid's x
-        axial_datum.annotate_defects(doc["defects"], calibration, scan.mount, notes)
+        axial_datum.annotate_defects(doc["defects"], calibration, mount, notes)
     cloud.scalars["deviation"] = out["deviation"]
     registration = doc["registration"]
     for key in ("T_stage_part0", "T_stage_part0_prior", "T_part_priorpart"):

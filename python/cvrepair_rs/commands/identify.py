@@ -43,13 +43,16 @@ def register(app: typer.Typer) -> None:
             if given_on_command_line("--min-area-mm2"):
                 options["--min-area-mm2"] = ("min_area_mm2", min_area_mm2)
             params = make_params(IdentifyParams, options, sections.get("identify"))
-            scan = read_scan(archive, load_intensity=False)  # identify does not use it
+            scan = read_scan(archive, load_intensity=False)  # checked here, before the heavy work
             calib = read_calibration(calibration) if calibration is not None else None
             if cad is None:
                 if not scan.cad:
                     raise InputError(f"{archive}: the archive names no CAD file (part/cad is empty); pass --cad")
                 cad = archive.parent / scan.cad
-            insp = identify(scan, calib, cad, params=params, mounting=mounting, allow_nominal=allow_nominal)
+            # given the path, identify reads the archive itself and drops its profiles once they
+            # are reconstructed (a Scan held here would stay resident through the whole stage)
+            del scan
+            insp = identify(archive, calib, cad, params=params, mounting=mounting, allow_nominal=allow_nominal)
             for msg in insp.warnings:
                 console.print(f"[yellow]warning[/]: {msg}", highlight=False)
             with staged_output(out) as stage:

@@ -314,6 +314,67 @@ impl Piece {
         }
     }
 
+    /// Eight points whose convex hull contains the piece (an oriented box, mm): a tighter
+    /// bound than [`Piece::aabb`] on the rows a tilted tool can reach.
+    fn hull_points(&self) -> [V3; 8] {
+        // Box spanned by `o + a e + b n + c up` with a in [a0, a1], b, c in [-r, r] (c in
+        // [c0, c1] for prisms): `e`, `n`, `up` orthonormal.
+        let boxed = |o: V3, e: V3, n: V3, up: V3, a: (f64, f64), b: f64, c: (f64, f64)| {
+            let mut out = [[0.0; 3]; 8];
+            for (k, p) in out.iter_mut().enumerate() {
+                let aa = if k & 1 == 0 { a.0 } else { a.1 };
+                let bb = if k & 2 == 0 { -b } else { b };
+                let cc = if k & 4 == 0 { c.0 } else { c.1 };
+                *p = add(o, add(scale(e, aa), add(scale(n, bb), scale(up, cc))));
+            }
+            out
+        };
+        match *self {
+            Piece::Prism { origin, a_up, d, u_lo, u_hi, radius } => {
+                let (e, len) = in_plane_dir(d, a_up);
+                boxed(origin, e, cross(a_up, e), a_up, (-radius, len + radius), radius, (u_lo, u_hi))
+            }
+            Piece::Sweep { origin, a_up, dq, du, u_lo, u_hi, radius } => {
+                // The ramp stays in the prism over the stadium of `dq`, lengthened by `du`.
+                let (e, len) = in_plane_dir(dq, a_up);
+                boxed(origin, e, cross(a_up, e), a_up, (-radius, len + radius), radius, (u_lo + du.min(0.0), u_hi + du.max(0.0)))
+            }
+            Piece::Capsule { c0, c1, radius } => {
+                let d = sub(c1, c0);
+                let len = norm(d);
+                let e = if len > 1e-12 { scale(d, 1.0 / len) } else { [1.0, 0.0, 0.0] };
+                let (n, _) = in_plane_dir(any_normal(e), e);
+                boxed(c0, e, n, cross(e, n), (-radius, len + radius), radius, (-radius, radius))
+            }
+        }
+    }
+
+    /// True when the point `p` lies farther than `margin` (mm) outside a convex superset of
+    /// the piece, so no ray interval of the piece passes within `margin` of it.
+    #[inline]
+    fn clearly_outside(&self, p: V3, margin: f64) -> bool {
+        let beyond_stadium = |q: V3, d: V3, r: f64| {
+            let dd = dot(d, d);
+            let t = if dd > 0.0 { (dot(q, d) / dd).clamp(0.0, 1.0) } else { 0.0 };
+            let off = sub(q, scale(d, t));
+            let lim = r + margin;
+            dot(off, off) > lim * lim
+        };
+        match *self {
+            Piece::Prism { origin, a_up, d, u_lo, u_hi, radius } => {
+                let rel = sub(p, origin);
+                let u = dot(rel, a_up);
+                u < u_lo - margin || u > u_hi + margin || beyond_stadium(sub(rel, scale(a_up, u)), d, radius)
+            }
+            Piece::Sweep { origin, a_up, dq, du, u_lo, u_hi, radius } => {
+                let rel = sub(p, origin);
+                let u = dot(rel, a_up);
+                u < u_lo + du.min(0.0) - margin || u > u_hi + du.max(0.0) + margin || beyond_stadium(sub(rel, scale(a_up, u)), dq, radius)
+            }
+            Piece::Capsule { c0, c1, radius } => beyond_stadium(sub(p, c0), sub(c1, c0), radius),
+        }
+    }
+
     /// Axis-aligned bounding box (min, max), mm.
     fn aabb(&self) -> (V3, V3) {
         match *self {
@@ -347,6 +408,27 @@ impl Piece {
             }
         }
     }
+}
+
+/// Unit direction of `d` normal to the unit `up` and its length; an arbitrary unit normal to
+/// `up` when `d` has no such part.
+fn in_plane_dir(d: V3, up: V3) -> (V3, f64) {
+    let dp = reject(d, up);
+    let len = norm(dp);
+    if len > 1e-12 {
+        (scale(dp, 1.0 / len), len)
+    } else {
+        let n = reject(any_normal(up), up);
+        (scale(n, 1.0 / norm(n)), 0.0)
+    }
+}
+
+/// A vector not parallel to the unit `v` (its smallest component's axis).
+fn any_normal(v: V3) -> V3 {
+    let k = (0..3).min_by(|&a, &b| v[a].abs().total_cmp(&v[b].abs())).unwrap_or(0);
+    let mut e = [0.0; 3];
+    e[k] = 1.0;
+    e
 }
 
 fn unit(v: V3, what: &str) -> Result<V3> {
@@ -406,6 +488,15 @@ fn move_pieces(mv: &Move, cutter: &Cutter, tol: f64, out: &mut Vec<Piece>) -> Re
     }
     Ok(())
 }
+
+/// Tolerance of [`Stock::resolve`] (mm), so that an interval ending exactly at the surface (a
+/// tangent cut) counts.
+const RESOLVE_EPS: f64 = 1e-9;
+
+/// Distance (mm) beyond which a ray's surface point is taken as clear of a piece: far above
+/// [`RESOLVE_EPS`] plus the rounding of the interval arithmetic (~1e-12 mm at these sizes), so
+/// the pruning skips only rays the exact test would leave unchanged.
+const PRUNE_MARGIN_MM: f64 = 1e-6;
 
 /// A piece with the grid window its bounding box covers.
 #[derive(Debug, Clone, Copy)]
@@ -472,6 +563,9 @@ pub struct Stock {
     r: Vec<f64>,
     /// Upper bound of every radius (cuts only lower radii).
     r_bound: f64,
+    /// Visit every ray of every piece's bounding box (the reference the pruned search is
+    /// tested against) instead of skipping the rays the pieces provably miss.
+    exhaustive: bool,
 }
 
 impl Stock {
@@ -481,7 +575,7 @@ impl Stock {
         if !(radius_mm.is_finite() && radius_mm >= 0.0) {
             return Err(Error::input(format!("height field radius_mm = {radius_mm}; expected a finite value >= 0")));
         }
-        Ok(Stock { grid: CylGrid::full_turn(x_min, x_max, n_phi, n_x), r: vec![radius_mm; n_phi * n_x], r_bound: radius_mm })
+        Ok(Stock { grid: CylGrid::full_turn(x_min, x_max, n_phi, n_x), r: vec![radius_mm; n_phi * n_x], r_bound: radius_mm, exhaustive: false })
     }
 
     /// A stock from explicit radii (row-major, `n_phi` rows of `n_x`), mm.
@@ -503,7 +597,7 @@ impl Stock {
             )));
         }
         let r_bound = radii.iter().cloned().fold(0.0, f64::max);
-        Ok(Stock { grid: CylGrid::full_turn(x_min, x_max, n_phi, n_x), r: radii, r_bound })
+        Ok(Stock { grid: CylGrid::full_turn(x_min, x_max, n_phi, n_x), r: radii, r_bound, exhaustive: false })
     }
 
     /// Sample the outer surface of a mesh given in the part frame: each ray is cast inward from
@@ -517,7 +611,7 @@ impl Stock {
         if !(r_max_mm.is_finite() && r_max_mm > 0.0) {
             return Err(Error::input(format!("from_mesh: r_max_mm = {r_max_mm}; expected a finite value > 0")));
         }
-        let grid = Stock { grid: CylGrid::full_turn(x_min, x_max, n_phi, n_x), r: Vec::new(), r_bound: 0.0 };
+        let grid = Stock { grid: CylGrid::full_turn(x_min, x_max, n_phi, n_x), r: Vec::new(), r_bound: 0.0, exhaustive: false };
         let radii: Vec<f64> = (0..n_phi * n_x)
             .into_par_iter()
             .map(|k| {
@@ -600,6 +694,14 @@ impl Stock {
         &self.r
     }
 
+    /// The same stock searching every ray of every piece's bounding box when `on` (the slow
+    /// reference path; results are identical, see the tests), or only the rays the pieces can
+    /// reach (the default).
+    pub fn with_exhaustive_search(mut self, on: bool) -> Self {
+        self.exhaustive = on;
+        self
+    }
+
     /// Volume of material between radius 0 and the surface, mm^3 (trapezoidal in x, exact
     /// `r^2 / 2 dphi` in phi per ray).
     pub fn volume(&self) -> f64 {
@@ -626,8 +728,8 @@ impl Stock {
         let (dth, dx) = (self.d_phi(), self.dx());
         pieces
             .iter()
-            .filter_map(|p| {
-                let (lo, hi) = p.aabb();
+            .filter_map(|piece| {
+                let (lo, hi) = piece.aabb();
                 if hi[0] < self.grid.x0 - 0.5 * dx || lo[0] > self.grid.x_max() + 0.5 * dx {
                     return None;
                 }
@@ -654,12 +756,29 @@ impl Stock {
                             amax = amax.max(rel);
                         }
                     }
+                    if !self.exhaustive {
+                        // The oriented box's corners give a tighter range for a tilted tool, when
+                        // they all lie on the box's side of the axis (angles within pi/2 of it).
+                        let dir = [0.0, c_ang.cos(), c_ang.sin()];
+                        let pts = piece.hull_points();
+                        if pts.iter().all(|q| q[1] * dir[1] + q[2] * dir[2] > 0.0) {
+                            let (mut bmin, mut bmax) = (f64::INFINITY, f64::NEG_INFINITY);
+                            for q in &pts {
+                                let mut rel = q[2].atan2(q[1]) - c_ang;
+                                rel = (rel + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+                                bmin = bmin.min(rel);
+                                bmax = bmax.max(rel);
+                            }
+                            amin = amin.max(bmin);
+                            amax = amax.min(bmax);
+                        }
+                    }
                     let j0 = ((c_ang + amin) / dth).floor() as i64 - 1;
                     let j1 = ((c_ang + amax) / dth).ceil() as i64 + 1;
                     let n = ((j1 - j0 + 1) as usize).min(self.grid.n_phi);
                     (j0.rem_euclid(self.grid.n_phi as i64) as usize, n)
                 };
-                Some(Placed { piece: *p, row0, nrows, col0, col1 })
+                Some(Placed { piece: *piece, row0, nrows, col0, col1 })
             })
             .collect()
     }
@@ -671,8 +790,7 @@ impl Stock {
     /// Lower `r` through every interval that reaches the surface, until none does.
     #[inline]
     fn resolve(mut r: f64, intervals: &[(f64, f64)]) -> f64 {
-        // Tolerance so that an interval ending exactly at the surface (a tangent cut) counts.
-        const EPS: f64 = 1e-9;
+        const EPS: f64 = RESOLVE_EPS;
         loop {
             let mut lowered = false;
             for &(a, b) in intervals {
@@ -706,6 +824,14 @@ impl Stock {
         let mut buf: Vec<(f64, f64)> = Vec::with_capacity(8);
         for i in c0..=c1 {
             let o = [self.x(i), 0.0, 0.0];
+            // A ray is lowered only by an interval within RESOLVE_EPS of its surface point:
+            // skip the rays whose surface point is clearly outside every piece here.
+            if !self.exhaustive {
+                let surf = [o[0], row[i] * w[1], row[i] * w[2]];
+                if placed.iter().all(|p| i < p.col0 || i > p.col1 || p.piece.clearly_outside(surf, PRUNE_MARGIN_MM)) {
+                    continue;
+                }
+            }
             buf.clear();
             for p in placed {
                 if i >= p.col0 && i <= p.col1 {
@@ -1083,6 +1209,70 @@ mod tests {
         let vol = h.cut(&[mv], &cutter, 0.01).unwrap();
         assert!((vol - e.volume_mm3).abs() < 1e-9 * vol);
         assert_eq!(g.radii(), h.radii());
+    }
+
+    /// Same rays, radii and extremes exactly; sums (volume, moment) to the last bits, as rayon's
+    /// reduction order varies between runs.
+    fn same_chip(a: Engagement, b: Engagement) {
+        assert_eq!((a.rays_cut, a.depth_max_mm, a.lateral_min_mm, a.lateral_max_mm), (b.rays_cut, b.depth_max_mm, b.lateral_min_mm, b.lateral_max_mm));
+        assert!((a.volume_mm3 - b.volume_mm3).abs() <= 1e-12 * b.volume_mm3.abs(), "{a:?} vs {b:?}");
+        assert!((a.lateral_centroid_mm - b.lateral_centroid_mm).abs() <= 1e-12, "{a:?} vs {b:?}");
+    }
+
+    #[test]
+    fn pruned_search_equals_the_exhaustive_one() {
+        // A bumpy stock (a lump on a pipe) cut by flat and ball mills along radial, tilted,
+        // plunging, ramping and axis-turning moves around the part: every radius, volume and
+        // chip of the pruned search (oriented-box rows, surface-point rejection) must equal the
+        // exhaustive search's exactly.
+        let (nt, nx) = (900, 241);
+        let probe = Stock::new(-12.0, 12.0, nt, nx, 0.0).unwrap();
+        let mut radii = vec![0.0; nt * nx];
+        for j in 0..nt {
+            for i in 0..nx {
+                let (ph, x) = (probe.phi(j), probe.x(i));
+                let lump = 3.0 * (-((x - 1.0).powi(2) + (25.0 * (ph - 1.0)).powi(2)) / 18.0).exp();
+                radii[j * nx + i] = 25.0 + lump + 0.05 * (3.0 * x + 7.0 * ph).sin();
+            }
+        }
+        let base = Stock::from_radii(-12.0, 12.0, nt, nx, radii).unwrap();
+        let mut seed: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut n_cut = 0;
+        for kind in [CutterKind::Flat, CutterKind::Ball] {
+            let cutter = Cutter::new(kind, 3.0, 15.0).unwrap();
+            let mut fast = base.clone();
+            let mut slow = base.clone().with_exhaustive_search(true);
+            for _ in 0..40 {
+                let ph = 0.4 + 1.2 * rnd();
+                let radial = [0.0, -ph.cos(), -ph.sin()];
+                let tilt = |a: V3, t: f64| unit(add(a, [t, 0.3 * t * ph.sin(), -0.3 * t * ph.cos()]), "").unwrap();
+                let a0 = tilt(radial, 0.6 * (rnd() - 0.5));
+                let a1 = if rnd() < 0.3 { tilt(radial, 0.6 * (rnd() - 0.5)) } else { a0 };
+                let r_tip = 25.0 + 4.0 * rnd() - 1.0;
+                let start = [-8.0 + 16.0 * rnd(), r_tip * ph.cos(), r_tip * ph.sin()];
+                let (dph, r_end) = (0.2 * (rnd() - 0.5), r_tip + if rnd() < 0.4 { 2.0 * (rnd() - 0.5) } else { 0.0 });
+                let end = [start[0] + 6.0 * (rnd() - 0.5), r_end * (ph + dph).cos(), r_end * (ph + dph).sin()];
+                let mv = Move { start, end, axis_start: a0, axis_end: a1 };
+                same_chip(fast.engagement(&mv, &cutter, 0.02).unwrap(), slow.engagement(&mv, &cutter, 0.02).unwrap());
+                let e = fast.cut_engaged(&mv, &cutter, 0.02).unwrap();
+                same_chip(e, slow.cut_engaged(&mv, &cutter, 0.02).unwrap());
+                n_cut += usize::from(e.rays_cut > 0);
+                assert_eq!(fast.radii(), slow.radii());
+            }
+            let batch = [line_at(0.0, -5.0, 5.0), line_at(0.0, -6.0, 6.0)].map(|mut m| {
+                m.start[2] = 26.0;
+                m.end[2] = 26.5;
+                m
+            });
+            let (v_fast, v_slow) = (fast.cut(&batch, &cutter, 0.02).unwrap(), slow.cut(&batch, &cutter, 0.02).unwrap());
+            assert!((v_fast - v_slow).abs() <= 1e-12 * v_slow.abs(), "{v_fast} vs {v_slow}");
+            assert_eq!(fast.radii(), slow.radii());
+        }
+        assert!(n_cut > 30, "only {n_cut} of 80 moves cut material");
     }
 
     #[test]
