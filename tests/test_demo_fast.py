@@ -3,6 +3,8 @@
 - the simulated robot's air-move skip (``mill.execute(skip_air=True)``) against cutting every
   segment through ``HeightField.engagement`` (``skip_air=False``): the same stock to the bit
   and the same per-segment records to 1e-9;
+- the stock's pruned ray search against its exhaustive reference (``exhaustive_reference``):
+  the same stock to the bit through ``mill.execute``;
 - the air test itself is sound: it never calls a segment clear that ``engagement`` finds
   cutting;
 - the loop's native cut prediction (``repair_loop.predict_cut``) against the Python reference
@@ -70,6 +72,30 @@ def test_air_skip_mills_exactly_what_the_reference_mills(kind, depth, tilt, monk
     assert np.array_equal(r_ref, r_fast)
     for a, b in zip(ref.passes, fast.passes):
         assert a.removed_mm3 == pytest.approx(b.removed_mm3, abs=1e-9)
+        for name in ("depth_mm", "width_mm", "force_n", "deflection_axial_mm", "deflection_lateral_mm"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("kind,depth,tilt", [("flat", 1.2, 0.2), ("flat", 0.3, 25.0), ("ball", 0.6, 10.0)])
+def test_pruned_ray_search_mills_what_the_exhaustive_search_mills(kind, depth, tilt) -> None:
+    """The stock's default ray search (rows from the tool's oriented box, rays whose surface
+    point is clearly outside the tool skipped) against visiting every ray of each move's
+    bounding box (``exhaustive_reference``), through the robot's whole chip-and-deflection loop
+    with tools tilted up to 25 degrees: the same stock to the bit, the same records to 1e-9."""
+    identity = mill_mod.MachineTruth(np.eye(4), np.eye(4), np.eye(4))
+    cutter = _native.Cutter(kind, 4.0, 20.0)
+    runs = {}
+    for exhaustive in (True, False):
+        stock = _bumped_stock()
+        if exhaustive:
+            stock = stock.exhaustive_reference()
+        res = mill_mod.execute(_passes(depth, tilt), stock, cutter, identity, mill_mod.MillParams(), skip_air=False)
+        runs[exhaustive] = (stock.radii, res)
+    (r_ref, ref), (r_fast, fast) = runs[True], runs[False]
+    assert ref.removed_mm3 > 50.0
+    assert np.array_equal(r_ref, r_fast)
+    for a, b in zip(ref.passes, fast.passes, strict=True):
+        assert a.removed_mm3 == pytest.approx(b.removed_mm3, rel=1e-12)
         for name in ("depth_mm", "width_mm", "force_n", "deflection_axial_mm", "deflection_lateral_mm"):
             np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-9, err_msg=name)
 

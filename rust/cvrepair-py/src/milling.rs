@@ -287,6 +287,12 @@ impl PyHeightField {
         engagement_dict(py, &e)
     }
 
+    /// A copy of this stock whose cuts and engagements visit every ray of each move's bounding
+    /// box: the slow reference the default (pruned) search is tested against; same results.
+    fn exhaustive_reference(&self) -> Self {
+        PyHeightField { inner: self.inner.clone().with_exhaustive_search(true) }
+    }
+
     /// The outer surface as a closed, outward-oriented mesh (part frame, mm): every
     /// `stride_phi`-th row and `stride_x`-th column, flat end discs. Returns
     /// (vertices (V, 3) float64, faces (F, 3) int64).
