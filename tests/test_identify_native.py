@@ -1,7 +1,7 @@
 """The native identify stage (``cvrepair::identify`` through ``identify()``) against the previous
 Python path on the simulator's clay-lump scene: the same reconstruction, then Python-driven ICP
 (``register``), the signed distance of every point (``signed_distance``) and the NumPy reference
-segmentation (``segment_turned(reference=True)``). Same defect count and kinds, volume within
+segmentation (``tests/identify_reference.py``). Same defect count and kinds, volume within
 1 %, centroid within 0.01 mm, the same keys in every section of ``defects.json``; and both
 against the simulator's truth."""
 
@@ -12,8 +12,10 @@ import pytest
 
 from cvrepair_rs import archive, frames
 from cvrepair_rs.identify import (IdentifyParams, PreparedCad, grid_cell_from_sampling, identify,
-                                  pca_neighbours_for_sampling, scan_sampling, segment_turned)
+                                  pca_neighbours_for_sampling, scan_sampling)
 from cvrepair_rs.noise import estimate_scan_noise
+
+from identify_reference import segment_turned_reference
 from cvrepair_rs.reconstruct import FilterParams, poses_for, reconstruct
 from cvrepair_rs.register import register, signed_distance
 
@@ -47,9 +49,9 @@ def _previous_path(scan, cad, params):
     sd = signed_distance(cad.mesh, pts)
     cell = grid_cell_from_sampling(float(reg.spacing), sampling)
     edges = cad.sharp_edge_samples(params.sharp_edge_angle_deg, cell / 2)
-    defects, members, suppressed, grid, thresholds = segment_turned(
+    defects, members, suppressed, grid, thresholds = segment_turned_reference(
         pts, sd["distance"], sd["closest"], sd["normal"], np.asarray(sd["sign_reliable"], bool), params,
-        float(reg.spacing), edges, reference=True, cell_mm=cell)
+        float(reg.spacing), edges, cell_mm=cell)
     return reg, defects, members, suppressed, grid, thresholds
 
 

@@ -10,8 +10,9 @@ import pytest
 
 from cvrepair_rs import _native
 from cvrepair_rs.grid import CylGrid
-from cvrepair_rs.identify import (IdentifyParams, _cell_heights, _components, _dilate, _sharp_edge_samples, _smooth,
-                                  segment_turned)
+from cvrepair_rs.identify import IdentifyParams, _sharp_edge_samples, segment_turned
+
+from identify_reference import _cell_heights, _components, _dilate, _smooth, segment_turned_reference
 
 from test_identify_segmentation import _scene
 
@@ -22,7 +23,7 @@ def test_native_segmentation_matches_the_numpy_reference():
     edges = _sharp_edge_samples(np.asarray(m.vertices), np.asarray(m.faces), params.sharp_edge_angle_deg, 0.3)
     args = (pts, sd["distance"], sd["closest"], sd["normal"], np.ones(len(pts), bool), params, 0.35, edges)
     fast = segment_turned(*args)
-    ref = segment_turned(*args, reference=True)
+    ref = segment_turned_reference(*args)
     assert len(fast[0]) == len(ref[0]) == 2
     for a, b in zip(fast[0], ref[0]):
         assert a["kind"] == b["kind"] and a["n_points"] == b["n_points"]
