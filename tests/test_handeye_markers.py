@@ -284,7 +284,7 @@ def test_bad_inputs_to_the_fits_are_named(paper) -> None:
 
 
 def _posterior_numpy(inside, outside, radius, guess, half, step, tau=0.03, eps=0.01):
-    """The posterior of ``handeye._centre_posterior`` by brute force over every label and
+    """The posterior of ``_centre_posterior`` (tests/handeye_holes_reference.py) by brute force over every label and
     candidate (the implementation before it moved to Rust)."""
     g = np.arange(-half, half + 1e-12, step)
     CX, CY = np.meshgrid(guess[0] + g, guess[1] + g, indexing="ij")
@@ -304,7 +304,7 @@ def _posterior_numpy(inside, outside, radius, guess, half, step, tau=0.03, eps=0
 def test_native_rim_posterior_matches_brute_force() -> None:
     """Rust's posterior (pruned labels, parallel) against numpy over every label: the same mean,
     covariance and evidence on a jittered lattice around a 2.5 mm hole, with mislabels."""
-    from cvrepair_rs.handeye import _centre_posterior
+    from handeye_holes_reference import _centre_posterior
 
     rng = np.random.default_rng(4)
     pts = np.stack(np.meshgrid(np.arange(-4.5, 4.5, 0.3), np.arange(-4.5, 4.5, 0.2)), -1).reshape(-1, 2)

@@ -234,6 +234,15 @@ def handeye_solve(
     With the pose-error arguments the calibration's pose stds enter the covariance. Returns
     handeye.json's transform part as JSON; refusals raise CalibrationError with .reason."""
 
+def handeye_detect_holes(
+    points: npt.NDArray[np.float64], profile: npt.NDArray[np.int64], index: npt.NDArray[np.int64], params_json: str,
+    depth_noise_mm: float, lateral_jitter_mm: float, rays: npt.NDArray[np.float64] | None = None,
+) -> str:
+    """Marker holes in a reconstructed scan (cvrepair::handeye::detect_holes): points (N, 3) S0 mm
+    with their profile / pixel provenance (N,), the scan's noise (std, mm), rays (N, 3) unit
+    laser-ray directions toward the scanner for entry_labels. Returns {holes, cylinder,
+    thresholds} as JSON; refusals raise InputError / CalibrationError with .reason."""
+
 def handeye_check_markers(c_robot: npt.NDArray[np.float64], what: str, collinear_ratio: float) -> None:
     """Refuse fewer than 3 markers or collinear ones (CalibrationError)."""
 

@@ -257,9 +257,48 @@ fn handeye_rotation_vector<'py>(py: Python<'py>, R: PyReadonlyArray2<'py, f64>) 
     Ok(handeye::rotation_vector(&r).to_vec().into_pyarray(py))
 }
 
+/// Marker holes in a reconstructed scan (`cvrepair::handeye::detect_holes`): `points` (N, 3)
+/// S0 mm, `profile` and `index` (N,) the samples' provenance, `rays` (N, 3) unit laser-ray
+/// directions toward the scanner in S0 (for `entry_labels`) or None; `params_json`:
+/// `HandEyeParams`; `depth_noise_mm`, `lateral_jitter_mm`: the scan's noise (std, mm). Returns
+/// the detection (`holes`, `cylinder`, `thresholds`) as JSON; refusals raise `InputError` /
+/// `CalibrationError` with `.reason` / `.fields_json`.
+#[pyfunction]
+#[pyo3(signature = (points, profile, index, params_json, depth_noise_mm, lateral_jitter_mm, rays=None))]
+fn handeye_detect_holes(
+    py: Python<'_>,
+    points: PyReadonlyArray2<'_, f64>,
+    profile: PyReadonlyArray1<'_, i64>,
+    index: PyReadonlyArray1<'_, i64>,
+    params_json: &str,
+    depth_noise_mm: f64,
+    lateral_jitter_mm: f64,
+    rays: Option<PyReadonlyArray2<'_, f64>>,
+) -> PyResult<String> {
+    fn xyz<'a>(a: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<&'a [[f64; 3]]> {
+        if a.shape()[1] != 3 {
+            return Err(InputError::new_err(format!("{what}: expected an (n, 3) float64 array, got shape {:?}", a.shape())));
+        }
+        let flat = a.as_slice().map_err(|_| InputError::new_err(format!("{what}: expected a C-contiguous array")))?;
+        Ok(flat.as_chunks::<3>().0)
+    }
+    let pts = xyz(&points, "points")?;
+    let ray_arr = rays.as_ref().map(|r| xyz(r, "rays")).transpose()?;
+    let prof = profile.as_slice().map_err(|_| InputError::new_err("profile: expected a C-contiguous int64 array"))?;
+    let idx = index.as_slice().map_err(|_| InputError::new_err("index: expected a C-contiguous int64 array"))?;
+    let params = params_from(params_json)?;
+    let noise = handeye::ScanNoise { depth_noise_mm, lateral_jitter_mm };
+    let det = run_detached(py, "handeye_detect_holes", || {
+        let cloud = handeye::HoleCloud { points: pts, profile: prof, index: idx, rays: ray_arr };
+        handeye::detect_holes(&cloud, &params, &noise).map_err(Into::into)
+    })?;
+    serde_json::to_string(&det).map_err(|e| crate::errors::CvRepairError::new_err(format!("detect_holes result: {e}")))
+}
+
 /// Register this domain's functions on the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(handeye_solve, m)?)?;
+    m.add_function(wrap_pyfunction!(handeye_detect_holes, m)?)?;
     m.add_function(wrap_pyfunction!(handeye_check_markers, m)?)?;
     m.add_function(wrap_pyfunction!(handeye_umeyama, m)?)?;
     m.add_function(wrap_pyfunction!(handeye_weighted_rigid, m)?)?;

@@ -236,6 +236,75 @@ pub enum HandEyeError {
         /// Covariances given.
         n_covariances: usize,
     },
+    /// The detector's arrays differ in length.
+    #[error(
+        "detect_holes: {n_points} points but {n_profile} profile and {n_index} pixel indices{}; expected one of each per point",
+        n_rays.map(|n| format!(" and {n} ray directions")).unwrap_or_default()
+    )]
+    CloudArrays {
+        /// Points.
+        n_points: usize,
+        /// Profile indices.
+        n_profile: usize,
+        /// Pixel indices.
+        n_index: usize,
+        /// Ray directions, when given.
+        n_rays: Option<usize>,
+    },
+    /// Too few points to fit the part's cylinder and find holes.
+    #[error("detect_holes: the cloud has {n_points} points; expected at least {needed} (is the scan of the marker part empty?)")]
+    TooFewPoints {
+        /// Points given.
+        n_points: usize,
+        /// The least accepted.
+        needed: usize,
+    },
+    /// Points that are NaN or infinite.
+    #[error("detect_holes: {n_non_finite} point(s) are not finite (the first at row {first_point}); expected finite S0 mm")]
+    NonFinitePoints {
+        /// How many.
+        n_non_finite: usize,
+        /// Row of the first.
+        first_point: usize,
+    },
+    /// A sample's (profile, pixel) provenance is negative or beyond any scanner's.
+    #[error("detect_holes: point {point} has profile {profile}, pixel {index}; expected 0 <= profile < 1e6 and 0 <= pixel < 1e5")]
+    SampleIndex {
+        /// Row of the point.
+        point: usize,
+        /// Its profile.
+        profile: i64,
+        /// Its pixel.
+        index: i64,
+    },
+    /// The scan noise the thresholds scale with is not usable.
+    #[error("detect_holes: noise {field} = {value}; expected a finite value > 0 (>= 0 for the jitter), in mm")]
+    InvalidNoise {
+        /// `depth_noise_mm` or `lateral_jitter_mm`.
+        field: String,
+        /// The value.
+        value: f64,
+    },
+    /// The part's cylinder fit did not converge to a finite cylinder.
+    #[error("detect_holes: the part's cylinder fit gave radius {radius_mm} mm, axis {axis:?}; expected a finite cylinder about an axis near +x (is the cloud in S0?)")]
+    CylinderFit {
+        /// Fitted radius, mm.
+        radius_mm: f64,
+        /// Fitted axis.
+        axis: [f64; 3],
+    },
+    /// The scan's sample spacing is zero or not finite (repeated points).
+    #[error("detect_holes: sample spacing {spacing_mm:?} mm along and across the profiles; expected positive spacings (repeated points?)")]
+    SampleSpacing {
+        /// Median spacing along a profile and between profiles, mm.
+        spacing_mm: [f64; 2],
+    },
+    /// The centre posterior refused its input (a bug: the detector validates it first).
+    #[error("detect_holes: the hole centre posterior refused: {message}")]
+    CentrePosterior {
+        /// Its message.
+        message: String,
+    },
 }
 
 fn std_basis_text(basis: &str, covariance_std_deg: f64) -> String {
@@ -249,7 +318,13 @@ fn std_basis_text(basis: &str, covariance_std_deg: f64) -> String {
 impl From<HandEyeError> for Error {
     fn from(e: HandEyeError) -> Self {
         let category = match e {
-            HandEyeError::InvalidPointPairs { .. } | HandEyeError::InvalidWeights { .. } | HandEyeError::InvalidCovariances { .. } => {
+            HandEyeError::InvalidPointPairs { .. }
+            | HandEyeError::InvalidWeights { .. }
+            | HandEyeError::InvalidCovariances { .. }
+            | HandEyeError::CloudArrays { .. }
+            | HandEyeError::NonFinitePoints { .. }
+            | HandEyeError::SampleIndex { .. }
+            | HandEyeError::InvalidNoise { .. } => {
                 Category::Input
             }
             _ => Category::Calibration,

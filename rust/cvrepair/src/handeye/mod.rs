@@ -38,6 +38,7 @@
 pub mod covariance;
 pub mod error;
 pub mod fit;
+pub mod holes;
 pub mod matching;
 mod params;
 pub mod poses;
@@ -48,6 +49,7 @@ use serde::Serialize;
 
 pub use covariance::{axis_name, rigid_fit_covariance, transform_uncertainty, FitCovariance, TransformUncertainty};
 pub use error::{Ambiguity, HandEyeError};
+pub use holes::{detect_holes, CylinderFit, Hole, HoleCloud, HoleDetection, HoleRejection, HoleStatus, HoleThresholds, ScanNoise};
 pub use fit::{robust_rigid_fit, rotation_angle_deg, rotation_vector, umeyama, weighted_rigid, RobustFit};
 pub use matching::{assignment_cost, check_angle_units, check_unique_assignment, greedy_assign, marker_assignments, Assignment, Uniqueness};
 pub use params::{HandEyeParams, HoleWalls};
