@@ -5,9 +5,10 @@
 Prints the wall and process-CPU time of ``handeye`` (reconstruction, detection, matching, fit),
 the machine's load average, the errors against the simulator's truth, a cProfile top list, and
 with ``--reference`` the reference path (``HandEyeParams(fast_paths=False)``) and the rotation
-between the two transforms (goal: within 0.005 deg).
+between the two transforms (goal: within 0.005 deg); with ``--previous`` the same with the Python
+detector the native one replaced (``tests/handeye_holes_reference.py``).
 
-Run: python benchmarks/bench_handeye_speed.py [--dir DIR] [--reference] [--profile]
+Run: python benchmarks/bench_handeye_speed.py [--dir DIR] [--reference] [--previous] [--profile]
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dir", type=Path, default=None, help="reuse/keep the simulated archive here")
     ap.add_argument("--reference", action="store_true", help="also run the reference path and compare")
+    ap.add_argument("--previous", action="store_true", help="also run with the previous (Python) hole detector and compare")
     ap.add_argument("--profile", action="store_true", help="print the cProfile top entries of one fast run")
     a = ap.parse_args()
     tmp = None
@@ -78,6 +80,19 @@ def main() -> None:
         out = io.StringIO()
         pstats.Stats(pr, stream=out).sort_stats("tottime").print_stats(15)
         print(out.getvalue())
+    if a.previous:
+        import sys
+        from unittest import mock
+
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+        from handeye_holes_reference import detect_holes as detect_holes_reference
+
+        with mock.patch("cvrepair_rs.handeye.detect_holes", detect_holes_reference):
+            prev, wall_p, cpu_p = _run(scan, csv, cal, HandEyeParams())
+        Tp = np.asarray(prev["T_robot_table"])
+        print(f"handeye (previous Python detector): wall {wall_p:.1f} s, process CPU {cpu_p:.1f} s (load {os.getloadavg()[0]:.1f}); "
+              f"rotation error {rotation_angle_deg(inv(Tt) @ Tp):.4f} deg; native vs previous: "
+              f"{rotation_angle_deg(inv(Tp) @ T):.2e} deg, {np.linalg.norm(T[:3, 3] - Tp[:3, 3]):.2e} mm (goal <= 0.005 deg)")
     if a.reference:
         ref, wall_r, cpu_r = _run(scan, csv, cal, HandEyeParams(fast_paths=False))
         Tr = np.asarray(ref["T_robot_table"])

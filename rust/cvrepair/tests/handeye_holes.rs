@@ -1,7 +1,8 @@
 //! Marker-hole detection from arrays (no Python) against analytic truth: a synthetic scan of a
 //! cylinder (radius 60 mm, axis along +x off the origin) on a (profile, pixel) lattice of 0.1 mm,
-//! with radial-walled holes 2 mm deep of radius 2.5 mm at known centres, depth noise, isolated
-//! deep spikes and one hole cut by the scan's end; and the inputs the detector refuses. Frames
+//! with radial-walled holes 2 mm deep of radius 2.5 mm at known centres, a triangulation shadow
+//! over one side of each floor (no return there), depth noise, isolated deep spikes and one hole
+//! cut by the scan's end; and the inputs the detector refuses. Frames
 //! and units as `cvrepair::handeye::holes`: points in S0, mm.
 
 use cvrepair::handeye::{detect_holes, HandEyeError, HandEyeParams, HoleCloud, HoleRejection, HoleStatus, HoleWalls, ScanNoise};
@@ -38,8 +39,13 @@ struct Scan {
     index: Vec<i64>,
 }
 
+/// Width of the floor strip along each hole's +phi wall that the camera cannot see, mm.
+const SHADOW_MM: f64 = 1.2;
+
 /// One profile per azimuth step (arc 0.1 mm) over -0.5..0.5 rad, one pixel per 0.1 mm of the
-/// axis; inside a hole (tangent distance below its radius) the sample is on the floor.
+/// axis; inside a hole (tangent distance below its radius) the sample is on the floor, except
+/// in the shadowed strip, where the scanner returns nothing: the cavity's centroid is then
+/// ~0.4 mm off the hole's centre toward -phi, and only the shadow labels put it back.
 fn scan(spike_prob: f64) -> Scan {
     let mut rng = Noise(0x5eed_1234_abcd_ef01);
     let n_prof = (1.0 / (PITCH / R)).round() as i64;
@@ -50,6 +56,13 @@ fn scan(spike_prob: f64) -> Scan {
         for px in 0..n_pix {
             let s = S_RANGE.0 + px as f64 * PITCH;
             let in_hole = HOLES.iter().any(|&(hs, hphi)| (s - hs).hypot(R * (phi - hphi).sin()) < HOLE_R);
+            let shadowed = HOLES.iter().any(|&(hs, hphi)| {
+                let y = R * (phi - hphi).sin();
+                (s - hs).hypot(y) < HOLE_R && y > HOLE_R - SHADOW_MM
+            });
+            if shadowed {
+                continue;
+            }
             let mut rho = if in_hole { R - DEPTH } else { R } + DEPTH_NOISE * rng.normal();
             if rng.uniform() < spike_prob {
                 rho -= 3.0;
@@ -93,12 +106,22 @@ fn detected_centres_match_the_drilled_ones() {
         let c = h.centre_S0.unwrap();
         let err = ((c[0] - truth[0]).powi(2) + (c[1] - truth[1]).powi(2) + (c[2] - truth[2]).powi(2)).sqrt();
         // The labels sit on a 0.1 mm lattice with 0.02 mm depth noise: the posterior mean is
-        // within a tenth of the pitch (measured 0.001-0.004 mm); a centre off by one lattice
+        // within a tenth of the pitch (measured 0.0019-0.0030 mm); a centre off by one lattice
         // step or a wrong tangent scale (R vs R - depth) would be 0.1 mm.
+        eprintln!("hole at {truth:?}: centre error {err:.5} mm, std {:.4} mm", h.centre_std_mm.unwrap());
         assert!(err < 0.01, "hole at {truth:?}: detected {c:?}, error {err} mm");
         assert!(h.centre_std_mm.unwrap() < 0.05);
         assert!((h.radius_mm.unwrap() - HOLE_R).abs() < 0.03, "radius {:?}", h.radius_mm);
         assert!(h.coverage_deg.unwrap() > 350.0);
+    }
+    // Without the shadow labels the one-sided floor pulls every centre toward the lit side.
+    let biased = detect_holes(&cloud, &HandEyeParams { shadow_labels: false, ..params() }, &noise()).unwrap();
+    for &(hs, hphi) in &HOLES[..4] {
+        let truth = true_centre(hs, hphi);
+        let c = biased.holes.iter().filter_map(|h| h.centre_S0).find(|c| (c[0] - truth[0]).hypot(c[1] - truth[1]) < 1.0).unwrap();
+        let err = ((c[0] - truth[0]).powi(2) + (c[1] - truth[1]).powi(2) + (c[2] - truth[2]).powi(2)).sqrt();
+        eprintln!("without shadow labels: centre error {err:.4} mm");
+        assert!(err > 0.012, "{err}"); // measured 0.020-0.021 mm, against 0.002-0.003 with them
     }
     let cut = det.holes.iter().find(|h| h.axial_mm > 17.0).expect("the hole at the scan's end");
     assert_eq!(cut.status, HoleStatus::Rejected);
