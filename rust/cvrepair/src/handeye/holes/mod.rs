@@ -264,6 +264,9 @@ pub struct HoleDetection {
     pub thresholds: HoleThresholds,
 }
 
+/// Tangent-frame positions, mm.
+type Points2 = Vec<[f64; 2]>;
+
 /// The samples near one cavity (within 8 mm of its centroid, point order) in its tangent frame.
 struct Window {
     /// Point indices.
@@ -658,7 +661,7 @@ fn refine(
         Some(d) => vec![d / 2.0],
         None => (0..((4.0 - 1.5) / 0.05_f64).ceil() as usize).map(|k| 1.5 + k as f64 * 0.05).collect(),
     };
-    let coarse: Vec<(Vec<[f64; 2]>, Vec<[f64; 2]>)> =
+    let coarse: Vec<(Points2, Points2)> =
         ok.iter().map(|&k| (thin(&cands[k].labels.inside, coarse_n), thin(&cands[k].labels.outside, coarse_n))).collect();
     let mut cache: Vec<Option<f64>> = vec![None; radii.len()];
     let mut evidence = |k: usize| -> Result<f64, HandEyeError> {
