@@ -106,16 +106,8 @@ def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
 
 def measure_field_reference(grid: CylGrid, points_P: np.ndarray, deviation_mm: np.ndarray, region: np.ndarray,
                   cell_mm: float, tolerance_mm: float, smooth_cells: bool = True) -> MeasuredField:
-    """Excess above nominal (mm) on ``grid`` from a measured cloud.
-
-    Per-cell medians on a coarser measurement grid of ``cell_mm`` (several scanner points per
-    cell), gaps filled from neighbours, minus the median of the untouched surface in a ring
-    around ``region`` (so a small calibration or registration offset of the whole cloud does
-    not read as excess), a 3 x 3 mean, interpolated onto ``grid``; zero outside ``region`` and
-    below a threshold of three times the smoothed cells' noise (estimated from the medians'
-    scatter about the smoothed field), and at least a tenth of the tolerance. With
-    ``smooth_cells`` False the medians themselves are interpolated (sharper, noisier: the loop's
-    model of the stock for predicting chips)."""
+    """The NumPy reference of :func:`cvrepair_rs.repair_loop.measure_field` (same arguments and
+    result; the rules are in ``cvrepair::repair_loop::measure``'s module docs)."""
     x1 = grid.x0 + grid.dx * (grid.n_x - 1)
     r_ref = float(np.median(np.hypot(points_P[:, 1], points_P[:, 2]))) if len(points_P) else 1.0
     coarse = CylGrid.covering(grid.x0, x1, r_ref, cell_mm)
