@@ -31,6 +31,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::numeric::median_in_place;
+
 /// Parameters of [`locate_axial_datum`] (mm, degrees where the name says so).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -264,21 +266,9 @@ fn mad_scale(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    let med = median(v);
+    let med = median_in_place(v);
     let mut dev: Vec<f64> = v.iter().map(|a| (a - med).abs()).collect();
-    1.4826 * median(&mut dev)
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    let n = v.len();
-    let (_, m, _) = v.select_nth_unstable_by(n / 2, |a, b| a.total_cmp(b));
-    let hi = *m;
-    if n % 2 == 1 {
-        hi
-    } else {
-        let lo = v[..n / 2].iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        0.5 * (lo + hi)
-    }
+    1.4826 * median_in_place(&mut dev)
 }
 
 /// Locate the axial datum in scan points given in the part frame: `x_mm` along the axis,

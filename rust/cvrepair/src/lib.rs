@@ -42,6 +42,7 @@
 
 pub mod error;
 pub mod mesh;
+pub(crate) mod numeric;
 pub mod grid;
 pub mod frames;
 pub mod filters;

@@ -32,43 +32,7 @@ impl Mesh {
     /// Errors name the offending vertex or triangle: no triangles, a non-finite vertex, an index
     /// out of range, or every triangle degenerate.
     pub fn new(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Self> {
-        if faces.is_empty() {
-            return Err(Error::Geometry("mesh has no faces; expected at least one triangle".into()));
-        }
-        if let Some(i) = vertices.iter().position(|v| v.iter().any(|c| !c.is_finite())) {
-            return Err(Error::Geometry(format!("mesh vertex {i} is not finite: {:?}", vertices[i])));
-        }
-        let nv = vertices.len() as u64;
-        if let Some(i) = faces.iter().position(|f| f.iter().any(|&k| u64::from(k) >= nv)) {
-            return Err(Error::Geometry(format!(
-                "mesh face {i} = {:?} indexes a vertex >= the {nv} vertices given",
-                faces[i]
-            )));
-        }
-        let points: Vec<Point3<f64>> = vertices.iter().map(|v| Point3::new(v[0], v[1], v[2])).collect();
-        let mut kept: Vec<[u32; 3]> = Vec::with_capacity(faces.len());
-        let mut source_faces: Vec<u32> = Vec::with_capacity(faces.len());
-        let mut seen = std::collections::HashSet::with_capacity(faces.len());
-        for (fi, f) in faces.iter().enumerate() {
-            let (a, b, c) = (points[f[0] as usize], points[f[1] as usize], points[f[2] as usize]);
-            let area2 = (b - a).cross(&(c - a)).norm();
-            let scale = (b - a).norm().max((c - a).norm()).max(1e-300);
-            if area2 <= 1e-12 * scale * scale {
-                continue;
-            }
-            let mut key = *f;
-            key.sort_unstable();
-            if seen.insert(key) {
-                kept.push(*f);
-                source_faces.push(fi as u32);
-            }
-        }
-        if kept.is_empty() {
-            return Err(Error::Geometry(format!(
-                "all {} mesh faces are degenerate (zero area); expected real triangles",
-                faces.len()
-            )));
-        }
+        let (points, kept, source_faces) = kept_triangles(vertices, faces, "mesh", true)?;
         let dropped_triangles = faces.len() - kept.len();
         let oriented_flags = TriMeshFlags::ORIENTED | TriMeshFlags::MERGE_DUPLICATE_VERTICES;
         match TriMesh::with_flags(points.clone(), kept.clone(), oriented_flags) {
@@ -104,6 +68,60 @@ impl Mesh {
     pub fn source_face(&self, kept: usize) -> usize {
         self.source_faces[kept] as usize
     }
+}
+
+/// Validate `vertices` (mm) and `faces` and keep the triangles a BVH can use: errors (naming
+/// the mesh as `what`) for no faces, a non-finite vertex, an index out of range or every
+/// triangle degenerate; zero-area triangles are dropped, and with `drop_duplicates` also every
+/// repeat of a vertex triple. Returns the points, the kept triangles and, for each, its index in
+/// `faces`.
+pub(crate) fn kept_triangles(
+    vertices: &[[f64; 3]],
+    faces: &[[u32; 3]],
+    what: &str,
+    drop_duplicates: bool,
+) -> Result<(Vec<Point3<f64>>, Vec<[u32; 3]>, Vec<u32>)> {
+    if faces.is_empty() {
+        return Err(Error::Geometry(format!("{what} has no faces; expected at least one triangle")));
+    }
+    if let Some(i) = vertices.iter().position(|v| v.iter().any(|c| !c.is_finite())) {
+        return Err(Error::Geometry(format!("{what} vertex {i} is not finite: {:?}", vertices[i])));
+    }
+    let nv = vertices.len() as u64;
+    if let Some(i) = faces.iter().position(|f| f.iter().any(|&k| u64::from(k) >= nv)) {
+        return Err(Error::Geometry(format!(
+            "{what} face {i} = {:?} indexes a vertex >= the {nv} vertices given",
+            faces[i]
+        )));
+    }
+    let points: Vec<Point3<f64>> = vertices.iter().map(|v| Point3::new(v[0], v[1], v[2])).collect();
+    let mut kept: Vec<[u32; 3]> = Vec::with_capacity(faces.len());
+    let mut source_faces: Vec<u32> = Vec::with_capacity(faces.len());
+    let mut seen = std::collections::HashSet::with_capacity(if drop_duplicates { faces.len() } else { 0 });
+    for (fi, f) in faces.iter().enumerate() {
+        let (a, b, c) = (points[f[0] as usize], points[f[1] as usize], points[f[2] as usize]);
+        let area2 = (b - a).cross(&(c - a)).norm();
+        let scale = (b - a).norm().max((c - a).norm()).max(1e-300);
+        if area2 <= 1e-12 * scale * scale {
+            continue;
+        }
+        if drop_duplicates {
+            let mut key = *f;
+            key.sort_unstable();
+            if !seen.insert(key) {
+                continue;
+            }
+        }
+        kept.push(*f);
+        source_faces.push(fi as u32);
+    }
+    if kept.is_empty() {
+        return Err(Error::Geometry(format!(
+            "all {} {what} faces are degenerate (zero area); expected real triangles",
+            faces.len()
+        )));
+    }
+    Ok((points, kept, source_faces))
 }
 
 /// A closed, consistently oriented surface has every directed edge exactly once and its

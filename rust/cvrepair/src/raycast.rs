@@ -24,6 +24,7 @@
 
 use nalgebra::{Point3, Vector3};
 use parry3d_f64::query::{Ray, RayCast};
+use parry3d_f64::shape::TriMesh;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -78,23 +79,7 @@ fn check_rays(origins: &[[f64; 3]], directions: &[[f64; 3]], names: (&str, &str)
 /// First hit of the ray from `origin` along `direction` (any non-zero length) within
 /// `max_dist_mm`, or `None`. Coordinates in the mesh frame, mm.
 pub fn cast_ray(mesh: &Mesh, origin: &[f64; 3], direction: &[f64; 3], max_dist_mm: f64) -> Option<RayHit> {
-    let d = Vector3::from(*direction);
-    let len = d.norm();
-    if len == 0.0 || !len.is_finite() {
-        return None;
-    }
-    let ray = Ray::new(Point3::from(*origin), d / len);
-    let hit = mesh.trimesh.cast_local_ray_and_get_normal(&ray, max_dist_mm, false)?;
-    let n_tri = mesh.num_triangles() as u32;
-    let kept = match hit.feature {
-        parry3d_f64::shape::FeatureId::Face(f) => (if f >= n_tri { f - n_tri } else { f }) as usize,
-        // parry always reports a face for triangle meshes; a vertex/edge id would be a parry change.
-        _ => return None,
-    };
-    let tri = mesh.trimesh.triangle(kept as u32);
-    let n = (tri.b - tri.a).cross(&(tri.c - tri.a));
-    let n = n / n.norm();
-    Some(RayHit { distance_mm: hit.time_of_impact, face: mesh.source_face(kept), normal: [n.x, n.y, n.z] })
+    first_hit(&mesh.trimesh, &|kept| mesh.source_face(kept), origin, direction, max_dist_mm)
 }
 
 /// Cast every ray (row `i`: `origins[i]` along `directions[i]`) against `mesh`, in parallel.
@@ -105,6 +90,52 @@ pub fn cast_ray(mesh: &Mesh, origin: &[f64; 3], direction: &[f64; 3], max_dist_m
 /// allowed: no limit).
 pub fn cast_rays(
     mesh: &Mesh,
+    origins: &[[f64; 3]],
+    directions: &[[f64; 3]],
+    max_dist_mm: f64,
+) -> Result<RayHits> {
+    cast_rays_on(&mesh.trimesh, &|kept| mesh.source_face(kept), origins, directions, max_dist_mm)
+}
+
+/// For each segment `starts[i] -> ends[i]` (mm, mesh frame), whether the mesh crosses it
+/// strictly inside, i.e. at a distance in `(eps_mm, L - eps_mm)` from the start (module docs).
+/// Segments no longer than `2 * eps_mm` are never occluded. Parallel over segments.
+pub fn segments_occluded(mesh: &Mesh, starts: &[[f64; 3]], ends: &[[f64; 3]], eps_mm: f64) -> Result<Vec<bool>> {
+    segments_occluded_on(&mesh.trimesh, starts, ends, eps_mm)
+}
+
+/// [`cast_ray`] on any parry3d mesh; `source_face` maps parry's triangle index to the caller's
+/// face numbering (meshes drop degenerate triangles, so the two differ).
+pub(crate) fn first_hit(
+    trimesh: &TriMesh,
+    source_face: &(dyn Fn(usize) -> usize + Sync),
+    origin: &[f64; 3],
+    direction: &[f64; 3],
+    max_dist_mm: f64,
+) -> Option<RayHit> {
+    let d = Vector3::from(*direction);
+    let len = d.norm();
+    if len == 0.0 || !len.is_finite() {
+        return None;
+    }
+    let ray = Ray::new(Point3::from(*origin), d / len);
+    let hit = trimesh.cast_local_ray_and_get_normal(&ray, max_dist_mm, false)?;
+    let n_tri = trimesh.num_triangles() as u32;
+    let kept = match hit.feature {
+        parry3d_f64::shape::FeatureId::Face(f) => (if f >= n_tri { f - n_tri } else { f }) as usize,
+        // parry always reports a face for triangle meshes; a vertex/edge id would be a parry change.
+        _ => return None,
+    };
+    let tri = trimesh.triangle(kept as u32);
+    let n = (tri.b - tri.a).cross(&(tri.c - tri.a));
+    let n = n / n.norm();
+    Some(RayHit { distance_mm: hit.time_of_impact, face: source_face(kept), normal: [n.x, n.y, n.z] })
+}
+
+/// [`cast_rays`] on any parry3d mesh (see [`first_hit`] for `source_face`).
+pub(crate) fn cast_rays_on(
+    trimesh: &TriMesh,
+    source_face: &(dyn Fn(usize) -> usize + Sync),
     origins: &[[f64; 3]],
     directions: &[[f64; 3]],
     max_dist_mm: f64,
@@ -128,7 +159,7 @@ pub fn cast_rays(
         .for_each(|(chunk, ((dist, face), normal))| {
             let base = chunk * RAYS_PER_TASK;
             for j in 0..dist.len() {
-                if let Some(hit) = cast_ray(mesh, &origins[base + j], &directions[base + j], max_dist_mm) {
+                if let Some(hit) = first_hit(trimesh, source_face, &origins[base + j], &directions[base + j], max_dist_mm) {
                     dist[j] = hit.distance_mm;
                     face[j] = hit.face as i64;
                     normal[j] = hit.normal;
@@ -138,10 +169,13 @@ pub fn cast_rays(
     Ok(out)
 }
 
-/// For each segment `starts[i] -> ends[i]` (mm, mesh frame), whether the mesh crosses it
-/// strictly inside, i.e. at a distance in `(eps_mm, L - eps_mm)` from the start (module docs).
-/// Segments no longer than `2 * eps_mm` are never occluded. Parallel over segments.
-pub fn segments_occluded(mesh: &Mesh, starts: &[[f64; 3]], ends: &[[f64; 3]], eps_mm: f64) -> Result<Vec<bool>> {
+/// [`segments_occluded`] on any parry3d mesh.
+pub(crate) fn segments_occluded_on(
+    trimesh: &TriMesh,
+    starts: &[[f64; 3]],
+    ends: &[[f64; 3]],
+    eps_mm: f64,
+) -> Result<Vec<bool>> {
     check_rays(starts, ends, ("starts", "ends"))?;
     if !(eps_mm.is_finite() && eps_mm >= 0.0) {
         return Err(Error::input(format!("eps_mm = {eps_mm}; expected a finite margin >= 0 in mm")));
@@ -159,7 +193,7 @@ pub fn segments_occluded(mesh: &Mesh, starts: &[[f64; 3]], ends: &[[f64; 3]], ep
             }
             let u = d / len;
             let ray = Ray::new(Point3::from(s + eps_mm * u), u);
-            mesh.trimesh.intersects_local_ray(&ray, len - 2.0 * eps_mm)
+            trimesh.intersects_local_ray(&ray, len - 2.0 * eps_mm)
         })
         .collect())
 }

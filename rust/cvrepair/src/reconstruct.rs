@@ -27,6 +27,7 @@ use crate::error::{Error, Result};
 use crate::filters::{self, SpikeParams, Viewpoints};
 use crate::frames::{laser_to_frame, Frame, FrameChain, ProfileGrid};
 use crate::noise;
+use crate::numeric::median_in_place;
 use crate::rigid::general;
 
 /// Residual factor of a C1 curvature jump for the spike filter's two-sided parabola, in units of
@@ -175,24 +176,10 @@ pub fn data_quantum(z: &[f32], stated_mm: f64) -> f64 {
     if off.is_empty() {
         return 0.0;
     }
-    if median(&mut off) < GRID_TOL {
+    if median_in_place(&mut off) < GRID_TOL {
         stated_mm
     } else {
         0.0
-    }
-}
-
-/// numpy's median (the mean of the two middle values for an even count); empties give NaN.
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_unstable_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
     }
 }
 
@@ -281,7 +268,7 @@ pub fn column_abscissa(x: &[f32], z: &[f32], profiles: usize, points_per_profile
         .map(|(m, i)| f64::from(x[m * p + i + 1]) - f64::from(x[m * p + i]))
         .filter(|d| d.is_finite())
         .collect();
-    let step = median(&mut steps);
+    let step = median_in_place(&mut steps);
     let sign = if step.is_finite() && step < 0.0 { -1.0 } else { 1.0 };
     let cols: Vec<f32> = (0..p).map(|i| ((i as f64 - (p as f64 - 1.0) / 2.0) * (sign * spacing_mm)) as f32).collect();
     x.iter()

@@ -41,6 +41,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::grid::{Cutter, CylGrid, HeightField};
+use crate::numeric::{largest_within, wrap_pi};
 
 /// Parameters of the generator (mm, rad).
 #[derive(Debug, Clone)]
@@ -164,15 +165,6 @@ pub struct ToolPath {
     pub safe_radius: f64,
 }
 
-fn wrap_pi(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let mut v = (a + std::f64::consts::PI).rem_euclid(t) - std::f64::consts::PI;
-    if v < -std::f64::consts::PI {
-        v += t;
-    }
-    v
-}
-
 /// Stage angle presenting the part-frame direction at angle `phi` at the working azimuth.
 pub fn stage_angle_for(phi: f64, params: &PathParams) -> f64 {
     let d = params.t_stage_part0.fixed_view::<3, 3>(0, 0) * Vector3::new(0.0, phi.cos(), phi.sin());
@@ -282,19 +274,7 @@ fn stepover_for_cusp(cutter: &Cutter, r: f64, cusp: f64, cap: f64) -> f64 {
         Some(rho) => rho - r,
         None => f64::INFINITY,
     };
-    let (mut lo, mut hi) = (0.0, cap);
-    if rise(hi) <= cusp {
-        return hi;
-    }
-    for _ in 0..60 {
-        let mid = 0.5 * (lo + hi);
-        if rise(mid) <= cusp {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    lo
+    largest_within(rise, cap, cusp)
 }
 
 fn check_params(hf: &HeightField, cutter: &Cutter, p: &PathParams) -> Result<()> {

@@ -4,20 +4,7 @@
 
 use nalgebra::{DMatrix, DVector, Matrix4, Rotation3, Unit, Vector3};
 
-/// Median (mean of the two middle values for an even count); NaN for no values.
-pub(crate) fn median(values: &[f64]) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
+pub(crate) use crate::numeric::median;
 
 /// numpy.unwrap of angles (rad): consecutive jumps of pi or more are taken modulo 2 pi.
 pub(crate) fn unwrap(theta: &[f64]) -> Vec<f64> {

@@ -29,8 +29,9 @@
 
 use nalgebra::{Matrix6, Vector3, Vector6};
 
-/// The residual used per correspondence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The residual used per correspondence (serde: `"point_to_point"` / `"point_to_plane"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Method {
     /// Euclidean distance to the closest target point.
     PointToPoint,
@@ -57,8 +58,9 @@ impl Method {
     }
 }
 
-/// Robust M-estimator kernel.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Robust M-estimator kernel (serde: `"none"`, `"huber"`, `"tukey"`, `"cauchy"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Kernel {
     /// Plain least squares (weight 1).
     None,

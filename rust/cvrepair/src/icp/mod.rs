@@ -48,13 +48,19 @@ pub mod target;
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 pub use factor::{Kernel, Method};
 pub use target::{CloudTarget, MeshTarget, Target};
 
 /// ICP settings. Lengths are in the data's units; `None`/empty means "derive from the data".
-#[derive(Debug, Clone)]
+///
+/// Serialised (serde) with the field names of `cvrepair_rs.register.ICPParams`, i.e. of the
+/// `[identify.icp]` TOML section: angles carry their unit in the key, `rotation_tolerance_rad`
+/// and `normal_compatibility_deg` (given in degrees, held here in radians).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct IcpParams {
     /// Error metric of each correspondence (point-to-point or point-to-plane).
     pub method: Method,
@@ -73,6 +79,7 @@ pub struct IcpParams {
     /// Stop when the translation increment is below this (data units); `None` = `1e-3 h`.
     pub translation_tolerance: Option<f64>,
     /// Stop when the rotation increment is below this (rad).
+    #[serde(rename = "rotation_tolerance_rad")]
     pub rotation_tolerance: f64,
     /// Stop when the relative change of the cost is below this.
     pub relative_cost_tolerance: f64,
@@ -85,7 +92,9 @@ pub struct IcpParams {
     /// Neighbours used for PCA normals of a cloud target (and of the source when needed).
     pub normal_neighbours: usize,
     /// Reject a correspondence when the source normal (k-NN PCA, rotated by the current
-    /// estimate) and the target normal differ by more than this angle (rad). `None` = off.
+    /// estimate) and the target normal differ by more than this angle (rad; serialised in
+    /// degrees as `normal_compatibility_deg`). `None` = off.
+    #[serde(rename = "normal_compatibility_deg", with = "option_degrees")]
     pub normal_compatibility: Option<f64>,
     /// At most this many source points take part in each level: a stratified random pool of
     /// [`POOL_FACTOR`] times as many ([`prep::stratified_subset`], the points in their input
@@ -98,6 +107,19 @@ pub struct IcpParams {
     /// `rmse` / `fitness` are measured on the last level's points instead (with `max_points`,
     /// a normal-space sample: its fitness weights directions, not points).
     pub per_point_distances: bool,
+}
+
+/// An optional angle held in radians and written in degrees.
+mod option_degrees {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(rad: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        rad.map(f64::to_degrees).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.map(f64::to_radians))
+    }
 }
 
 /// Pool size over the sample size in [`IcpParams::max_points`]: normal-space sampling needs

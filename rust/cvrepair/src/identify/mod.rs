@@ -178,17 +178,17 @@ pub fn identify(
         Some(s) => s.clone(),
         None => {
             let mut s = IcpSettings::for_identify();
-            s.normal_neighbours = sampling::pca_neighbours_for_sampling(&steps, s.normal_neighbours);
+            s.icp.normal_neighbours = sampling::pca_neighbours_for_sampling(&steps, s.icp.normal_neighbours);
             s
         }
     };
-    let icp_params = icp_settings.to_core()?;
-    let reg = icp::register(points, &MeshTarget::new(mesh), &Matrix4::identity(), &icp_params)?;
+    icp_settings.validate()?;
+    let reg = icp::register(points, &MeshTarget::new(mesh), &Matrix4::identity(), &icp_settings.icp)?;
     if reg.stop_reason == StopReason::InsufficientOverlap {
         let e = IdentifyError::RegistrationFailed {
             fitness: reg.fitness,
             final_max_distance_mm: reg.final_max_distance,
-            min_fitness: icp_settings.min_fitness,
+            min_fitness: icp_settings.icp.min_fitness,
         };
         if icp_settings.raise_on_failure {
             return Err(e);
@@ -218,7 +218,7 @@ pub fn identify(
     })?;
 
     let (mut rmse, mut fitness) = (reg.rmse, reg.fitness);
-    if !icp_settings.per_point_distances {
+    if !icp_settings.icp.per_point_distances {
         // ICP measured rmse / fitness on its sample only; every point's distance to the surface
         // is |deviation|, so the figures over all points (same definitions) come for free here.
         let (inl, sq) = deviation
@@ -252,8 +252,8 @@ pub fn identify(
         iterations: reg.iterations,
         converged: reg.converged,
         stop_reason: reg.stop_reason.as_str().into(),
-        method: icp_params.method.as_str().into(),
-        kernel: icp_params.kernel.as_str().into(),
+        method: icp_settings.icp.method.as_str().into(),
+        kernel: icp_settings.icp.kernel.as_str().into(),
         held_directions: reg
             .held
             .iter()
@@ -266,7 +266,7 @@ pub fn identify(
         segment: seg.thresholds,
         grid_source: if params.grid_mm.is_some() { "given".into() } else { "from the scan's sampling (grid_cell_from_sampling)".into() },
         sampling_mm: result::SamplingRecord { steps, nearest_neighbour_spacing_mm: spacing },
-        pca_normal_neighbours: icp_settings.normal_neighbours,
+        pca_normal_neighbours: icp_settings.icp.normal_neighbours,
         scan_noise,
     };
     Ok(Identification {

@@ -2,10 +2,11 @@
 //! `[identify.icp]` sub-section), field for field, with the same defaults as the Python models
 //! `cvrepair_rs.identify.IdentifyParams` and `cvrepair_rs.register.ICPParams`.
 
-use serde::{Deserialize, Serialize};
+use serde::de::Error as _;
+use serde::{Deserialize, Deserializer, Serialize};
 
 use super::IdentifyError;
-use crate::icp::{IcpParams, Kernel, Method};
+use crate::icp::IcpParams;
 
 /// Source points per ICP level in [`super::identify`] (normal-space sample of a stratified
 /// pool). The noise part of the registration error falls as sigma / sqrt(N): 10^4 points bring
@@ -30,71 +31,35 @@ pub const MAX_FALLBACK_FRACTION: f64 = 0.25;
 pub const DEFAULT_MIN_AREA_MM2: f64 = 2.0;
 
 /// ICP settings (`[identify.icp]`, the fields of `cvrepair_rs.register.ICPParams`; lengths in
-/// the data's units, mm here; `None` / empty = derived from the data).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+/// the data's units, mm here; `None` / empty = derived from the data): the core
+/// [`IcpParams`] with their keys at the same level, plus what identify does on failure.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct IcpSettings {
-    /// `"point_to_plane"` or `"point_to_point"`.
-    pub method: String,
-    /// `"none"`, `"huber"`, `"tukey"` or `"cauchy"`.
-    pub kernel: String,
-    /// Residual scale sigma (mm); `None` = 1.4826 median |r| each iteration.
-    pub kernel_scale: Option<f64>,
-    /// Fraction of the smallest residuals kept (trimmed ICP), in (0, 1].
-    pub trim_fraction: f64,
-    /// Voxel edge per level, coarse to fine, mm (0 = all points); empty = `[8h, 4h, 2h, 0]`.
-    pub voxel_sizes: Vec<f64>,
-    /// Maximum correspondence distance per level, mm; empty = geometric from `0.15 D` to `3h`.
-    pub max_correspondence_distances: Vec<f64>,
-    /// Iteration cap per level.
-    pub max_iterations: usize,
-    /// Translation increment tolerance, mm; `None` = `1e-3 h`.
-    pub translation_tolerance: Option<f64>,
-    /// Rotation increment tolerance, rad.
-    pub rotation_tolerance_rad: f64,
-    /// Relative cost change tolerance.
-    pub relative_cost_tolerance: f64,
-    /// A direction is weak below this eigenvalue ratio.
-    pub degeneracy_ratio: f64,
-    /// Hold weak directions at the prior.
-    pub hold_weak_directions: bool,
-    /// Below this inlier fraction the registration failed.
-    pub min_fitness: f64,
-    /// Neighbours for PCA normals.
-    pub normal_neighbours: usize,
-    /// Normal compatibility angle, deg; `None` = off.
-    pub normal_compatibility_deg: Option<f64>,
-    /// At most this many source points per level (normal-space sampling); `None` = all.
-    pub max_points: Option<usize>,
-    /// Closest-point distance of every source point at the end (else rmse / fitness come from
-    /// the signed distance of every point).
-    pub per_point_distances: bool,
+    /// The registration itself (`rotation_tolerance_rad`, `normal_compatibility_deg`, ...).
+    #[serde(flatten)]
+    pub icp: IcpParams,
     /// Refuse (`IdentifyError::RegistrationFailed`) on insufficient overlap instead of warning.
     pub raise_on_failure: bool,
 }
 
 impl Default for IcpSettings {
     fn default() -> Self {
-        IcpSettings {
-            method: "point_to_plane".into(),
-            kernel: "tukey".into(),
-            kernel_scale: None,
-            trim_fraction: 1.0,
-            voxel_sizes: Vec::new(),
-            max_correspondence_distances: Vec::new(),
-            max_iterations: 60,
-            translation_tolerance: None,
-            rotation_tolerance_rad: 1e-5,
-            relative_cost_tolerance: 1e-6,
-            degeneracy_ratio: 1e-3,
-            hold_weak_directions: true,
-            min_fitness: 0.3,
-            normal_neighbours: 10,
-            normal_compatibility_deg: None,
-            max_points: None,
-            per_point_distances: true,
-            raise_on_failure: true,
-        }
+        IcpSettings { icp: IcpParams::default(), raise_on_failure: true }
+    }
+}
+
+/// The section is flat (as the Python model is), and a misspelt key is refused: serde's
+/// `flatten` cannot deny unknown fields, so the one key of our own is taken off and
+/// [`IcpParams`] (which denies unknown fields) reads the rest.
+impl<'de> Deserialize<'de> for IcpSettings {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let mut section = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+        let raise_on_failure = match section.remove("raise_on_failure") {
+            Some(v) => bool::deserialize(v).map_err(|e| D::Error::custom(format!("raise_on_failure: {e}")))?,
+            None => IcpSettings::default().raise_on_failure,
+        };
+        let icp = IcpParams::deserialize(serde_json::Value::Object(section)).map_err(D::Error::custom)?;
+        Ok(IcpSettings { icp, raise_on_failure })
     }
 }
 
@@ -104,49 +69,32 @@ impl IcpSettings {
     /// [`REGISTRATION_POINTS`] points per level, rmse and fitness from the signed distance.
     pub fn for_identify() -> Self {
         IcpSettings {
-            normal_compatibility_deg: Some(45.0),
-            max_points: Some(REGISTRATION_POINTS),
-            per_point_distances: false,
+            icp: IcpParams {
+                normal_compatibility: Some(45f64.to_radians()),
+                max_points: Some(REGISTRATION_POINTS),
+                per_point_distances: false,
+                ..IcpParams::default()
+            },
             ..IcpSettings::default()
         }
     }
 
-    /// The core ICP parameters these settings describe.
-    pub fn to_core(&self) -> Result<IcpParams, IdentifyError> {
+    /// The ranges the Python model enforces that serde does not (names as in the section).
+    pub fn validate(&self) -> Result<(), IdentifyError> {
         let bad = |name: &str, value: String, expected: &str| IdentifyError::InvalidParameter {
             name: format!("icp.{name}"),
             value,
             expected: expected.into(),
         };
-        let method = Method::parse(&self.method).ok_or_else(|| bad("method", self.method.clone(), "'point_to_plane' or 'point_to_point'"))?;
-        let kernel = Kernel::parse(&self.kernel).ok_or_else(|| bad("kernel", self.kernel.clone(), "'none', 'huber', 'tukey' or 'cauchy'"))?;
-        if let Some(a) = self.normal_compatibility_deg {
-            if !(a > 0.0 && a <= 90.0) {
-                return Err(bad("normal_compatibility_deg", a.to_string(), "0 < angle <= 90 deg, or None"));
+        if let Some(a) = self.icp.normal_compatibility {
+            if !(a > 0.0 && a <= 90f64.to_radians()) {
+                return Err(bad("normal_compatibility_deg", a.to_degrees().to_string(), "0 < angle <= 90 deg, or None"));
             }
         }
-        if self.normal_neighbours < 3 {
-            return Err(bad("normal_neighbours", self.normal_neighbours.to_string(), "at least 3"));
+        if self.icp.normal_neighbours < 3 {
+            return Err(bad("normal_neighbours", self.icp.normal_neighbours.to_string(), "at least 3"));
         }
-        Ok(IcpParams {
-            method,
-            kernel,
-            kernel_scale: self.kernel_scale,
-            trim_fraction: self.trim_fraction,
-            voxel_sizes: self.voxel_sizes.clone(),
-            max_correspondence_distances: self.max_correspondence_distances.clone(),
-            max_iterations: self.max_iterations,
-            translation_tolerance: self.translation_tolerance,
-            rotation_tolerance: self.rotation_tolerance_rad,
-            relative_cost_tolerance: self.relative_cost_tolerance,
-            degeneracy_ratio: self.degeneracy_ratio,
-            hold_weak_directions: self.hold_weak_directions,
-            min_fitness: self.min_fitness,
-            normal_neighbours: self.normal_neighbours,
-            normal_compatibility: self.normal_compatibility_deg.map(f64::to_radians),
-            max_points: self.max_points,
-            per_point_distances: self.per_point_distances,
-        })
+        Ok(())
     }
 }
 
@@ -239,5 +187,61 @@ impl IdentifyParams {
         check("false_feature_max_height_mm", self.false_feature_max_height_mm, self.false_feature_max_height_mm >= 0.0, ">= 0 mm")?;
         check("lateral_normal_max", self.lateral_normal_max, self.lateral_normal_max > 0.0 && self.lateral_normal_max <= 1.0, "0 < value <= 1")?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::icp::{Kernel, Method};
+
+    /// The keys of `cvrepair_rs.register.ICPParams` (`[identify.icp]` in `cvrepair config --dump`).
+    const PYTHON_ICP_KEYS: [&str; 18] = [
+        "method", "kernel", "kernel_scale", "trim_fraction", "voxel_sizes", "max_correspondence_distances",
+        "max_iterations", "translation_tolerance", "rotation_tolerance_rad", "relative_cost_tolerance",
+        "degeneracy_ratio", "hold_weak_directions", "min_fitness", "normal_neighbours", "normal_compatibility_deg",
+        "max_points", "per_point_distances", "raise_on_failure",
+    ];
+
+    #[test]
+    fn icp_section_keeps_the_python_keys_and_units() {
+        let v = serde_json::to_value(IcpSettings::for_identify()).unwrap();
+        let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut want = PYTHON_ICP_KEYS.to_vec();
+        keys.sort_unstable();
+        want.sort_unstable();
+        assert_eq!(keys, want);
+        assert_eq!(v["method"], "point_to_plane");
+        assert_eq!(v["kernel"], "tukey");
+        assert!((v["normal_compatibility_deg"].as_f64().unwrap() - 45.0).abs() < 1e-12);
+
+        let s: IcpSettings = serde_json::from_str(
+            r#"{"method": "point_to_point", "kernel": "huber", "normal_compatibility_deg": 30,
+                "rotation_tolerance_rad": 2e-5, "raise_on_failure": false, "max_iterations": 7}"#,
+        )
+        .unwrap();
+        assert_eq!(s.icp.method, Method::PointToPoint);
+        assert_eq!(s.icp.kernel, Kernel::Huber);
+        assert_eq!(s.icp.normal_compatibility, Some(30f64.to_radians()));
+        assert_eq!(s.icp.rotation_tolerance, 2e-5);
+        assert_eq!(s.icp.max_iterations, 7);
+        assert!(!s.raise_on_failure);
+        assert_eq!(s.icp.min_fitness, IcpParams::default().min_fitness);
+        let defaults: IcpSettings = serde_json::from_str("{}").unwrap();
+        assert_eq!(defaults, IcpSettings::default());
+    }
+
+    #[test]
+    fn icp_section_refuses_unknown_keys_and_values() {
+        let e = serde_json::from_str::<IcpSettings>(r#"{"rotation_tolerance": 1e-5}"#).unwrap_err().to_string();
+        assert!(e.contains("unknown field `rotation_tolerance`"), "{e}");
+        let e = serde_json::from_str::<IcpSettings>(r#"{"kernel": "gauss"}"#).unwrap_err().to_string();
+        assert!(e.contains("unknown variant `gauss`"), "{e}");
+        let e = serde_json::from_str::<IdentifyParams>(r#"{"icp": {"raise_on_failure": 1}}"#).unwrap_err().to_string();
+        assert!(e.contains("raise_on_failure"), "{e}");
+        let s: IcpSettings = serde_json::from_str(r#"{"normal_compatibility_deg": 95}"#).unwrap();
+        assert!(matches!(s.validate(), Err(IdentifyError::InvalidParameter { name, .. }) if name == "icp.normal_compatibility_deg"));
+        let s: IcpSettings = serde_json::from_str(r#"{"normal_compatibility_deg": 90}"#).unwrap();
+        assert!(s.validate().is_ok());
     }
 }

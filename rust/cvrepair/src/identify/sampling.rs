@@ -24,19 +24,10 @@ pub struct Sampling {
 /// Median as numpy computes it (mean of the two middle values for an even count); 0 when empty.
 /// Reorders `values`.
 pub fn median(values: &mut [f64]) -> f64 {
-    let n = values.len();
-    if n == 0 {
+    if values.is_empty() {
         return 0.0;
     }
-    let mid = n / 2;
-    let (lower, m, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
-    let hi = *m;
-    if n % 2 == 1 {
-        hi
-    } else {
-        let lo = lower.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        0.5 * (lo + hi)
-    }
+    crate::numeric::median_in_place(values)
 }
 
 /// The sample steps of the scan `points` (part frame, axis +x, mm) with provenance `profile`,

@@ -2,32 +2,15 @@
 //! radius, normalised-convolution smoothing and hole filling, spike rejection, threshold and mask
 //! growth (see the stage docs).
 
-use std::f64::consts::{PI, TAU};
+use std::f64::consts::TAU;
 
 use crate::error::{ensure_finite, Error, Result};
 use crate::grid::{CylGrid, HeightField};
 use crate::mesh::Mesh;
+use crate::numeric::{median, wrap_pi};
 use crate::toolpath::nominal_radius_grid;
 
 use super::PlanParams;
-
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(TAU) - PI
-}
-
-/// Median (the mean of the two middle values for an even count); NaN for no values.
-pub(crate) fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
 
 /// Sum over a `(2 half + 1)^2` window of a row-major `(rows, cols)` array (zero padded), by
 /// cumulative sums along each axis in turn.
@@ -99,9 +82,9 @@ pub fn height_field_from_points(
     // Angular extent of the bbox from its corners (the defect sits on one side of the axis).
     let corners = [[lo[1], lo[2]], [lo[1], hi[2]], [hi[1], lo[2]], [hi[1], hi[2]]];
     let centre = (0.5 * (lo[2] + hi[2])).atan2(0.5 * (lo[1] + hi[1]));
-    let rel: Vec<f64> = corners.iter().map(|c| wrap(c[1].atan2(c[0]) - centre)).collect();
+    let rel: Vec<f64> = corners.iter().map(|c| wrap_pi(c[1].atan2(c[0]) - centre)).collect();
     let (rel_lo, rel_hi) = rel.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, &r| (a.0.min(r), a.1.max(r)));
-    let r_ref = median(rho.clone());
+    let r_ref = median(&rho);
     let g_mm = p.grid_mm;
     let pad = p.cutter_radius_mm + p.lead_radius_mm + p.margin_mm + g_mm;
     let dphi = g_mm / r_ref.max(1.0);
@@ -117,7 +100,7 @@ pub fn height_field_from_points(
     let turn_rows = (TAU / dphi).round() as i64;
     let mut cells: Vec<(usize, f64)> = Vec::with_capacity(points.len());
     for (k, q) in points.iter().enumerate() {
-        let mut j = (wrap(phi[k] - ph_lo) / dphi + 0.5 + 1e-12).floor() as i64;
+        let mut j = (wrap_pi(phi[k] - ph_lo) / dphi + 0.5 + 1e-12).floor() as i64;
         if j < 0 {
             j += turn_rows;
         }
@@ -176,9 +159,4 @@ mod tests {
         }
     }
 
-    #[test]
-    fn median_of_even_and_odd_counts() {
-        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
-    }
 }

@@ -68,19 +68,7 @@ pub fn finishing_dphi(p: &PlanParams, r: f64) -> f64 {
             }
         }
     };
-    let (mut lo, mut hi) = (0.0, p.stepover_mm / r);
-    if rise(hi) <= cusp {
-        return hi;
-    }
-    for _ in 0..60 {
-        let mid = 0.5 * (lo + hi);
-        if rise(mid) <= cusp {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    lo
+    crate::numeric::largest_within(rise, p.stepover_mm / r, cusp)
 }
 
 /// Refuse, before generating anything, a path that would need more than `p.max_passes` passes.

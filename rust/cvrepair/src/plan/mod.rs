@@ -582,7 +582,7 @@ pub fn check_cad_scale(cad: &Mesh, points: &[[f64; 3]], cad_name: &str) -> Resul
     let verts = cad.trimesh.vertices();
     let r_cad = verts.iter().map(|v| v.y.hypot(v.z)).fold(f64::NEG_INFINITY, f64::max);
     let [x0, x1] = mesh_x_range(cad);
-    let r_pts = height::median(points.iter().map(|q| q[1].hypot(q[2])).collect());
+    let r_pts = crate::numeric::median_in_place(&mut points.iter().map(|q| q[1].hypot(q[2])).collect::<Vec<_>>());
     let ratio = if r_cad > 0.0 { r_pts / r_cad } else { f64::INFINITY };
     if !(0.2 < ratio && ratio < 5.0) {
         return Err(PlanError::CadUnits {
