@@ -14,20 +14,8 @@ use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, P
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::convert::contiguous;
 use crate::errors::{run_detached, InputError};
-
-fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
-    arr: &'a numpy::PyReadonlyArray<'_, T, D>,
-    what: &str,
-) -> PyResult<&'a [T]> {
-    // `as_slice` also accepts Fortran-ordered arrays, whose memory is not row-major; refuse them
-    // rather than read the data transposed.
-    let c_order = if arr.is_c_contiguous() { arr.as_slice().ok() } else { None };
-    c_order.ok_or_else(|| {
-        InputError::new_err(format!("{what}: expected a C-contiguous array (np.ascontiguousarray)"))
-    })
-}
-
 fn options(robust: &str, max_iter: usize, min_points: usize) -> PyResult<FitOptions> {
     let robust = Robust::parse(robust).map_err(crate::errors::to_py)?;
     Ok(FitOptions { robust, max_iter, min_points })
@@ -49,7 +37,7 @@ fn fit_circle<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let method = CircleMethod::parse(method).map_err(crate::errors::to_py)?;
     let opts = options(robust, max_iter, min_points)?;
-    let (xs, ys) = (slice(&x, "x")?, slice(&y, "y")?);
+    let (xs, ys) = (contiguous(&x, "x")?, contiguous(&y, "y")?);
     let fit = run_detached(py, "fit_circle", || conic::fit_circle(xs, ys, method, &opts))?;
     let d = PyDict::new(py);
     d.set_item("center", fit.center.to_vec().into_pyarray(py))?;
@@ -79,7 +67,7 @@ fn fit_ellipse<'py>(
     min_points: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let opts = EllipseOptions { fit: options(robust, max_iter, min_points)?, fixed_minor, geometric };
-    let (xs, ys) = (slice(&x, "x")?, slice(&y, "y")?);
+    let (xs, ys) = (contiguous(&x, "x")?, contiguous(&y, "y")?);
     let fit = run_detached(py, "fit_ellipse", || conic::fit_ellipse(xs, ys, &opts))?;
     let d = PyDict::new(py);
     d.set_item("center", fit.center.to_vec().into_pyarray(py))?;
@@ -106,7 +94,7 @@ fn grid<'a>(
         )));
     }
     let (m, p) = (x.shape()[0], x.shape()[1]);
-    Ok((slice(x, "x")?, slice(y, "z")?, m, p))
+    Ok((contiguous(x, "x")?, contiguous(y, "z")?, m, p))
 }
 
 /// Package batched row results: `ok` (M,) bool, `inliers` (M, P) bool, `rms`, `sigma`,
@@ -226,7 +214,7 @@ fn fit_ellipses_batch<'py>(
 /// angles `phi` (rad) with isotropic noise `sigma` (mm). Returns a (3,) array.
 #[pyfunction]
 fn circle_kcr_std<'py>(py: Python<'py>, phi: PyReadonlyArray1<'py, f64>, sigma: f64) -> PyResult<Bound<'py, numpy::PyArray1<f64>>> {
-    let ph = slice(&phi, "phi")?;
+    let ph = contiguous(&phi, "phi")?;
     let v = run_detached(py, "circle_kcr_std", || conic::circle_kcr_std(ph, sigma))?;
     Ok(v.to_vec().into_pyarray(py))
 }
@@ -264,8 +252,8 @@ fn fit_cylinder_joint<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let robust = Robust::parse(robust).map_err(crate::errors::to_py)?;
     let (xs, zs, m, p) = grid(&x, &z)?;
-    let th = slice(&theta, "theta")?;
-    let st_raw = slice(&station, "station")?;
+    let th = contiguous(&theta, "theta")?;
+    let st_raw = contiguous(&station, "station")?;
     if let Some(bad) = st_raw.iter().find(|&&s| s < 0) {
         return Err(InputError::new_err(format!("station: index {bad} is negative; expected 0..K-1")));
     }
@@ -338,7 +326,7 @@ fn hole_centre_posterior<'py>(
         if a.shape()[1] != 2 {
             return Err(InputError::new_err(format!("{what}: shape {:?}; expected (n, 2) tangent-frame positions", a.shape())));
         }
-        Ok(slice(a, what)?.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+        Ok(contiguous(a, what)?.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
     }
     let (ins, outs) = (pairs(&inside, "inside")?, pairs(&outside, "outside")?);
     let model = cvrepair::rim::RimModel { radius, tau, eps };
@@ -410,12 +398,12 @@ fn calibrate_stage<'py>(
         let poses: Vec<Matrix4<f64>> = (0..sh[0]).map(|k| Matrix4::from_fn(|r, c| v[[k, r, c]])).collect();
         let vs = t_sp.as_array();
         inputs.push(ScanInput {
-            x: slice(x, "x")?,
-            z: slice(z, "z")?,
+            x: contiguous(x, "x")?,
+            z: contiguous(z, "z")?,
             profiles: x.shape()[0],
             points_per_profile: x.shape()[1],
-            theta: slice(theta, "theta")?,
-            station: slice(station, "station")?,
+            theta: contiguous(theta, "theta")?,
+            station: contiguous(station, "station")?,
             t_table_laser_nominal: poses,
             t_stage_part0_nominal: Matrix4::from_fn(|r, c| vs[[r, c]]),
             meta,
@@ -451,8 +439,8 @@ fn compensation_summary<'py>(
     profile: PyReadonlyArray1<'py, i64>,
     n_profiles: usize,
 ) -> PyResult<(f64, f64, f64)> {
-    let d = slice(&dev, "dev")?;
-    let p = slice(&profile, "profile")?;
+    let d = contiguous(&dev, "dev")?;
+    let p = contiguous(&profile, "profile")?;
     if d.len() != p.len() || d.is_empty() {
         return Err(InputError::new_err(format!("compensation_summary: {} deviations and {} profile indices; expected the same non-zero count", d.len(), p.len())));
     }

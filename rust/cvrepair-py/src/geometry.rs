@@ -7,10 +7,10 @@
 use std::borrow::Cow;
 
 use nalgebra::Matrix4;
-use numpy::ndarray::Array2;
-use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{Element, PyArray1, PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
+use crate::convert::{array2, points_out, row_major};
 use crate::errors::{run_detached, InputError};
 use crate::mesh::PyMesh;
 
@@ -50,18 +50,6 @@ fn array<'py, T: Element>(
     Ok(arr)
 }
 
-/// Row-major data of a borrowed array: a view when C-contiguous, else one copy in logical order.
-///
-/// (`as_slice` alone also accepts Fortran-ordered arrays, whose memory order is not row-major.)
-fn data<'a, T: Element + Copy>(arr: &'a PyReadonlyArrayDyn<'_, T>) -> Cow<'a, [T]> {
-    if arr.is_c_contiguous() {
-        if let Ok(s) = arr.as_slice() {
-            return Cow::Borrowed(s);
-        }
-    }
-    Cow::Owned(arr.as_array().iter().copied().collect())
-}
-
 /// (N, 3) float64 points as rows of `[f64; 3]`.
 struct Points3<'py> {
     arr: PyReadonlyArrayDyn<'py, f64>,
@@ -82,23 +70,11 @@ impl<'py> Points3<'py> {
     }
 
     fn rows(&self) -> Cow<'_, [[f64; 3]]> {
-        match data(&self.arr) {
+        match row_major(&self.arr) {
             Cow::Borrowed(s) => Cow::Borrowed(s.as_chunks::<3>().0),
             Cow::Owned(v) => Cow::Owned(v.as_chunks::<3>().0.to_vec()),
         }
     }
-}
-
-/// Move a row-major vector into a new (rows, cols) numpy array.
-fn matrix<'py, T: Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Arr2<'py, T>> {
-    Array2::from_shape_vec((rows, cols), v)
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
-}
-
-fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Arr2<'py, f64>> {
-    let n = v.len();
-    matrix(py, v.into_flattened(), n, 3)
 }
 
 fn indices_i64(v: Vec<usize>) -> Vec<i64> {
@@ -143,7 +119,7 @@ impl PyKdTree {
         let rows = q.rows();
         let (idx, dist) = run_detached(py, "KdTree.query", || self.inner.knn_batch(&rows, k))?;
         let n = q.len();
-        Ok((matrix(py, dist, n, k)?, matrix(py, indices_i64(idx), n, k)?))
+        Ok((array2(py, dist, (n, k))?, array2(py, indices_i64(idx), (n, k))?))
     }
 
     /// The nearest point of each query: `(dist (Q,) float64 mm, idx (Q,) int64)`.
@@ -273,7 +249,7 @@ fn vector_i32(obj: &Bound<'_, PyAny>, n: usize, what: &str) -> PyResult<Vec<i32>
         if a.ndim() != 1 {
             return Err(InputError::new_err(format!("{what}: expected {expect}, got shape {:?}", a.shape())));
         }
-        data(&a).into_owned()
+        row_major(&a).into_owned()
     } else if let Ok(a) = obj.extract::<PyReadonlyArrayDyn<'_, i64>>() {
         if a.ndim() != 1 {
             return Err(InputError::new_err(format!("{what}: expected {expect}, got shape {:?}", a.shape())));
@@ -356,7 +332,7 @@ fn laser_to_frame<'py>(
     let grid = Grid::new(x, z)?;
     let (m, p) = grid.shape();
     let theta = vector_f64(theta, m, "theta")?;
-    let theta = data(&theta);
+    let theta = row_major(&theta);
     let station = vector_i32(station, m, "station")?;
     let keep = keep
         .map(|k| {
@@ -368,7 +344,7 @@ fn laser_to_frame<'py>(
             Ok(a)
         })
         .transpose()?;
-    let keep = keep.as_ref().map(|k| data(k));
+    let keep = keep.as_ref().map(|k| row_major(k));
     let chain = cvrepair::frames::FrameChain::new(
         transforms4(T_table_laser, "T_table_laser")?,
         transform4(T_table_stage, "T_table_stage")?,
@@ -377,7 +353,7 @@ fn laser_to_frame<'py>(
     .map_err(crate::errors::to_py)?;
     let rec = match &grid {
         Grid::F32(xa, za) => {
-            let (xs, zs) = (data(xa), data(za));
+            let (xs, zs) = (row_major(xa), row_major(za));
             run_detached(py, "laser_to_frame", || {
                 let mut g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
                 if let Some(k) = &keep {
@@ -387,7 +363,7 @@ fn laser_to_frame<'py>(
             })?
         }
         Grid::F64(xa, za) => {
-            let (xs, zs) = (data(xa), data(za));
+            let (xs, zs) = (row_major(xa), row_major(za));
             run_detached(py, "laser_to_frame", || {
                 let mut g = cvrepair::frames::ProfileGrid::new(&xs, &zs, m, p, &theta, &station)?;
                 if let Some(k) = &keep {
@@ -461,15 +437,15 @@ fn spike_filter<'py>(
     let (m, p) = grid.shape();
     let keep = match &grid {
         Grid::F32(xa, za) => {
-            let (xs, zs) = (data(xa), data(za));
+            let (xs, zs) = (row_major(xa), row_major(za));
             run_detached(py, "spike_filter", || cvrepair::filters::spike_mask(&xs, &zs, m, p, &params))?
         }
         Grid::F64(xa, za) => {
-            let (xs, zs) = (data(xa), data(za));
+            let (xs, zs) = (row_major(xa), row_major(za));
             run_detached(py, "spike_filter", || cvrepair::filters::spike_mask(&xs, &zs, m, p, &params))?
         }
     };
-    matrix(py, keep, m, p)
+    array2(py, keep, (m, p))
 }
 
 /// Keep mask (N,) bool of statistical outlier removal: point i is an outlier when the mean
@@ -514,7 +490,7 @@ fn estimate_normals<'py>(
     let expect = "a (3,) float64 viewpoint or an (N, 3) float64 array of viewpoints in mm";
     let single: Option<[f64; 3]> = match viewpoints.extract::<PyReadonlyArrayDyn<'_, f64>>() {
         Ok(a) if a.ndim() == 1 && a.shape()[0] == 3 => {
-            let v = data(&a);
+            let v = row_major(&a);
             Some([v[0], v[1], v[2]])
         }
         Ok(a) if a.ndim() == 2 => None,

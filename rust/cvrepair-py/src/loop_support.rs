@@ -12,14 +12,8 @@ use cvrepair::dexel::Stock;
 use cvrepair::grid::{Cutter, CutterKind};
 use cvrepair::scan_mesh::RayMesh;
 
-use crate::convert::points_slice;
+use crate::convert::{points_out, points_owned as rows3};
 use crate::errors::{run_detached, InputError};
-
-fn rows3(arr: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 3]>> {
-    let flat = points_slice(arr, what)?;
-    Ok(flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-}
-
 fn faces_of(faces: &PyReadonlyArray2<'_, i64>) -> PyResult<Vec<[u32; 3]>> {
     if faces.shape()[1] != 3 {
         return Err(InputError::new_err(format!("RayMesh: faces must be (F, 3) integer vertex indices, got shape {:?}", faces.shape())));
@@ -34,14 +28,6 @@ fn faces_of(faces: &PyReadonlyArray2<'_, i64>) -> PyResult<Vec<[u32; 3]>> {
     }
     Ok(f)
 }
-
-fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let n = v.len();
-    Array2::from_shape_vec((n, 3), v.into_iter().flatten().collect())
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| InputError::new_err(format!("internal shape error: {e}")))
-}
-
 /// A triangle mesh for ray queries only (vertices mm, in the mesh's own frame): the BVH without
 /// the pseudo-normals a `Mesh` builds for signed distances, so several times cheaper to build.
 /// `cast_rays` and `segments_occluded` answer exactly as the module functions do on a `Mesh`

@@ -90,11 +90,7 @@ fn moves_from(
 }
 
 fn vec3(a: &PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<[f64; 3]> {
-    let view = a.as_array();
-    if view.len() != 3 {
-        return Err(InputError::new_err(format!("{what}: expected 3 values (mm), got {}", view.len())));
-    }
-    Ok([view[0], view[1], view[2]])
+    crate::convert::vec3(&a.as_array().to_vec(), what)
 }
 
 fn one_move(start: &PyReadonlyArray1<'_, f64>, end: &PyReadonlyArray1<'_, f64>, axis: &PyReadonlyArray1<'_, f64>) -> PyResult<Move> {

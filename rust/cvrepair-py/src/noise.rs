@@ -1,22 +1,12 @@
 //! Bindings of `cvrepair::noise`: a scan's depth noise, lateral jitter and pitch from its data.
 
-use std::borrow::Cow;
 
 use numpy::{Element, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
+use crate::convert::row_major;
 use crate::errors::{run_detached, InputError};
-
-/// Row-major copy-free view of a C-contiguous array (else one copy in logical order).
-fn data<'a, T: Element + Copy>(arr: &'a PyReadonlyArrayDyn<'_, T>) -> Cow<'a, [T]> {
-    if arr.is_c_contiguous() {
-        if let Ok(s) = arr.as_slice() {
-            return Cow::Borrowed(s);
-        }
-    }
-    Cow::Owned(arr.as_array().iter().copied().collect())
-}
 
 fn grid<'py, T: Element>(
     obj: &Bound<'py, PyAny>,
@@ -46,7 +36,7 @@ fn estimate_typed<T: Element + Copy + Into<f64> + Send + Sync>(
     if za.shape() != xa.shape() {
         return Err(InputError::new_err(format!("x has shape {:?} but z has {:?}", xa.shape(), za.shape())));
     }
-    let (xs, zs) = (data(xa), data(za));
+    let (xs, zs) = (row_major(xa), row_major(za));
     run_detached(py, "estimate_noise", || {
         cvrepair::noise::estimate_noise(&xs, &zs, m, p, station, n_stations, quantum_mm)
     })
@@ -90,7 +80,7 @@ fn estimate_noise<'py>(
         .map_err(|_| {
             InputError::new_err("station: expected an (M,) int32 array (one per profile)")
         })?;
-    let st: Vec<u32> = data(&st)
+    let st: Vec<u32> = row_major(&st)
         .iter()
         .enumerate()
         .map(|(i, &s)| {

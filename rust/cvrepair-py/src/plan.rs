@@ -2,7 +2,7 @@
 //! checks, robot-frame passes and feed, and its files. Part frame P for points, the grid and the
 //! CAD; robot frame R in the schedule; mm, rad, s. Parameters cross as the `[plan]` section's JSON.
 
-use numpy::ndarray::{Array1, Array2};
+use numpy::ndarray::Array1;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
@@ -10,38 +10,19 @@ use pyo3::types::{PyDict, PyList};
 use cvrepair::grid::{CylGrid, HeightField};
 use cvrepair::plan::{self, CellFrames, PlanParams, PlannedPath};
 
-use crate::convert::transform;
+use crate::convert::{array2, parse_params, points_out, points_owned as rows3, transform};
 use crate::errors::{run_detached, CvRepairError, InputError};
 use crate::mesh::PyMesh;
-use crate::planning::obstacle_from;
+use crate::planning::{obstacle_from, pass_dict, report_dict, PassKeys};
 
 type GridTuple = (f64, f64, usize, f64, f64, usize);
-
-fn params_from(json: &str) -> PyResult<PlanParams> {
-    serde_json::from_str(json).map_err(|e| InputError::new_err(format!("plan params: {e}")))
-}
 
 fn grid_tuple(g: &CylGrid) -> GridTuple {
     (g.phi0, g.dphi, g.n_phi, g.x0, g.dx, g.n_x)
 }
 
 fn field_array<'py>(py: Python<'py>, g: &CylGrid, v: &[f64]) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    Array2::from_shape_vec((g.n_phi, g.n_x), v.to_vec())
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| CvRepairError::new_err(format!("internal shape error: {e}")))
-}
-
-fn points_array<'py>(py: Python<'py>, v: &[[f64; 3]]) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    Array2::from_shape_vec((v.len(), 3), v.iter().flatten().copied().collect())
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| CvRepairError::new_err(format!("internal shape error: {e}")))
-}
-
-fn rows3(arr: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 3]>> {
-    if arr.shape()[1] != 3 {
-        return Err(InputError::new_err(format!("{what}: expected an (N, 3) float64 array in mm, got shape {:?}", arr.shape())));
-    }
-    Ok(arr.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+    array2(py, v.to_vec(), (g.n_phi, g.n_x))
 }
 
 fn frames_from(
@@ -72,17 +53,10 @@ impl PyPlannedPath {
     fn passes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
         let out = PyList::empty(py);
         for q in &self.inner.passes {
-            let d = PyDict::new(py);
-            d.set_item("layer", q.layer)?;
-            d.set_item("finishing", q.finishing)?;
-            d.set_item("line", q.line)?;
-            d.set_item("theta_rad", q.theta)?;
-            d.set_item("phi_rad", q.phi)?;
-            d.set_item("points_mm", points_array(py, &q.points_p)?)?;
-            d.set_item("axis", Array1::from_vec(q.axis_p.to_vec()).into_pyarray(py))?;
-            d.set_item("kinds", q.kinds.iter().map(|k| plan::export::kind_name(*k)).collect::<Vec<_>>())?;
-            d.set_item("points_R_mm", points_array(py, &q.points_r)?)?;
-            d.set_item("axes_R", points_array(py, &vec![q.axis_r; q.points_r.len()])?)?;
+            let keys = PassKeys { layer: q.layer, finishing: q.finishing, line: q.line, theta: q.theta, phi: q.phi };
+            let d = pass_dict(py, keys, &q.points_p, q.axis_p, &q.kinds)?;
+            d.set_item("points_R_mm", points_out(py, q.points_r.clone())?)?;
+            d.set_item("axes_R", points_out(py, vec![q.axis_r; q.points_r.len()])?)?;
             d.set_item("feed_dir_R", Array1::from_vec(q.feed_dir_r.to_vec()).into_pyarray(py))?;
             d.set_item("feed_mm_min", Array1::from_vec(q.feed_mm_min.clone()).into_pyarray(py))?;
             d.set_item("time_s", Array1::from_vec(q.time_s.clone()).into_pyarray(py))?;
@@ -105,10 +79,10 @@ impl PyPlannedPath {
             let d = PyDict::new(py);
             d.set_item("from_pass", l.from_pass.map_or(-1, |v| v as i64))?;
             d.set_item("to_pass", l.to_pass.map_or(-1, |v| v as i64))?;
-            d.set_item("points_mm", points_array(py, &l.points_p)?)?;
+            d.set_item("points_mm", points_out(py, l.points_p.clone())?)?;
             d.set_item("theta_rad", Array1::from_vec(l.theta.clone()).into_pyarray(py))?;
-            d.set_item("points_R_mm", points_array(py, &l.points_r)?)?;
-            d.set_item("axes_R", points_array(py, &l.axes_r)?)?;
+            d.set_item("points_R_mm", points_out(py, l.points_r.clone())?)?;
+            d.set_item("axes_R", points_out(py, l.axes_r.clone())?)?;
             d.set_item("segment_time_s", Array1::from_vec(l.segment_time_s.clone()).into_pyarray(py))?;
             d.set_item("time_s", l.time_s)?;
             d.set_item("feed_dir_R", Array1::from_vec(l.feed_dir_r.to_vec()).into_pyarray(py))?;
@@ -121,17 +95,7 @@ impl PyPlannedPath {
     /// `layer_heights_mm`, `roughing_stepover_rad`, `finishing_stepover_rad`, `safe_radius_mm`,
     /// `remaining_mm` (n_phi, n_x).
     fn report<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let p = &self.inner.path;
-        let d = PyDict::new(py);
-        d.set_item("max_gouge_mm", p.max_gouge.max(0.0))?;
-        d.set_item("max_remaining_mm", p.max_remaining)?;
-        d.set_item("uncovered_cells", p.uncovered_cells)?;
-        d.set_item("layer_heights_mm", p.layer_heights.clone())?;
-        d.set_item("roughing_stepover_rad", p.roughing_dphi.clone())?;
-        d.set_item("finishing_stepover_rad", p.finishing_dphi)?;
-        d.set_item("safe_radius_mm", p.safe_radius)?;
-        d.set_item("remaining_mm", field_array(py, &self.inner.height_field.grid, &p.remaining)?)?;
-        Ok(d)
+        report_dict(py, &self.inner.path, &self.inner.height_field.grid)
     }
 
     /// The height field planned (after the seam roll): `(grid, nominal_radius_mm, excess_mm)`.
@@ -182,7 +146,7 @@ fn plan_height_field_from_points<'py>(
     params_json: &str,
 ) -> PyResult<(GridTuple, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
     let pts = rows3(&points, "defect points")?;
-    let p = params_from(params_json)?;
+    let p = parse_params::<PlanParams>(params_json, "plan params")?;
     let m = &cad.inner;
     let hf = run_detached(py, "plan_height_field_from_points", || plan::height_field_from_points(&pts, m, bbox_min_mm, bbox_max_mm, &p))?;
     Ok((grid_tuple(&hf.grid), field_array(py, &hf.grid, &hf.nominal_radius)?, field_array(py, &hf.grid, &hf.excess)?))
@@ -229,7 +193,7 @@ fn plan_height_field<'py>(
         excess: excess_mm.as_array().iter().copied().collect(),
     };
     let frames = frames_from(&T_robot_table, &T_table_stage, &T_stage_part0)?;
-    let p = params_from(params_json)?;
+    let p = parse_params::<PlanParams>(params_json, "plan params")?;
     let obs = obstacles.iter().map(obstacle_from).collect::<PyResult<Vec<_>>>()?;
     let m = &cad.inner;
     let range = cad_x_range_mm.map(|r| [r.0, r.1]);
@@ -260,7 +224,7 @@ fn plan_points<'py>(
 ) -> PyResult<PyPlannedPath> {
     let pts = rows3(&points, "defect points")?;
     let frames = frames_from(&T_robot_table, &T_table_stage, &T_stage_part0)?;
-    let p = params_from(params_json)?;
+    let p = parse_params::<PlanParams>(params_json, "plan params")?;
     let obs = obstacles.iter().map(obstacle_from).collect::<PyResult<Vec<_>>>()?;
     let m = &cad.inner;
     let range = cad_x_range_mm.map(|r| [r.0, r.1]);

@@ -3,7 +3,7 @@
 //! obstacles as named; mm, rad, s.
 
 use nalgebra::{Isometry3, Matrix4};
-use numpy::ndarray::{Array1, Array2};
+use numpy::ndarray::Array1;
 use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
@@ -13,34 +13,12 @@ use cvrepair::feed::{self, FeedLimits, PathSamples};
 use cvrepair::grid::{Cutter, CutterKind, CylGrid, HeightField};
 use cvrepair::toolpath::{self, MoveKind, PathParams};
 
+use crate::convert::{array2, points_out, points_owned as rows3, transform as mat4, vec3};
 use crate::errors::{run_detached, InputError};
 use crate::mesh::PyMesh;
 
-fn vec3(v: Vec<f64>, what: &str) -> PyResult<[f64; 3]> {
-    <[f64; 3]>::try_from(v.as_slice())
-        .map_err(|_| InputError::new_err(format!("{what}: expected 3 numbers, got {}", v.len())))
-}
-
-fn rows3(arr: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 3]>> {
-    if arr.shape()[1] != 3 {
-        return Err(InputError::new_err(format!("{what}: expected an (N, 3) float64 array, got shape {:?}", arr.shape())));
-    }
-    Ok(arr.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
-}
-
-fn mat4(arr: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Matrix4<f64>> {
-    crate::convert::transform(arr, what)
-}
-
-fn points_array<'py>(py: Python<'py>, v: &[[f64; 3]]) -> PyResult<Bound<'py, numpy::PyArray2<f64>>> {
-    let flat: Vec<f64> = v.iter().flatten().copied().collect();
-    Array2::from_shape_vec((v.len(), 3), flat)
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
-}
-
 fn limits(v_max: Vec<f64>, a_max: Vec<f64>, feed_max: f64, v_start: f64, v_end: f64) -> PyResult<FeedLimits> {
-    Ok(FeedLimits { v_max: vec3(v_max, "v_max")?, a_max: vec3(a_max, "a_max")?, feed_max, v_start, v_end })
+    Ok(FeedLimits { v_max: vec3(&v_max, "v_max")?, a_max: vec3(&a_max, "a_max")?, feed_max, v_start, v_end })
 }
 
 fn schedule_dict<'py>(py: Python<'py>, s: feed::FeedSchedule) -> PyResult<Bound<'py, PyDict>> {
@@ -145,9 +123,9 @@ fn sample_path<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, n_grid:
     let p = run_detached(py, "sample_path", move || feed::sample_polyline(&pts, n_grid))?;
     let d = PyDict::new(py);
     d.set_item("s_mm", Array1::from_vec(p.s).into_pyarray(py))?;
-    d.set_item("q_mm", points_array(py, &p.q)?)?;
-    d.set_item("dq", points_array(py, &p.dq)?)?;
-    d.set_item("ddq", points_array(py, &p.ddq)?)?;
+    d.set_item("q_mm", points_out(py, p.q.clone())?)?;
+    d.set_item("dq", points_out(py, p.dq.clone())?)?;
+    d.set_item("ddq", points_out(py, p.ddq.clone())?)?;
     Ok(d)
 }
 
@@ -175,9 +153,48 @@ fn nominal_radius_grid<'py>(
     let g = grid_from(grid);
     let m = &mesh.inner;
     let v = run_detached(py, "nominal_radius_grid", || toolpath::nominal_radius_grid(m, &g, r_max))?;
-    Array2::from_shape_vec((g.n_phi, g.n_x), v)
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
+    array2(py, v, (g.n_phi, g.n_x))
+}
+
+/// Where a pass lies: layer, finishing flag, line, stage angle `theta` and part azimuth `phi` (rad).
+pub(crate) struct PassKeys {
+    pub layer: usize,
+    pub finishing: bool,
+    pub line: usize,
+    pub theta: f64,
+    pub phi: f64,
+}
+
+/// The part-frame keys of a pass dict: `layer`, `finishing`, `line`, `theta_rad` (stage),
+/// `phi_rad` (part azimuth), `points_mm` (N, 3, P), `axis` (3,), `kinds` (the move kind of the
+/// segment ending at each point).
+pub(crate) fn pass_dict<'py>(py: Python<'py>, k: PassKeys, points: &[[f64; 3]], axis: [f64; 3], kinds: &[MoveKind]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("layer", k.layer)?;
+    d.set_item("finishing", k.finishing)?;
+    d.set_item("line", k.line)?;
+    d.set_item("theta_rad", k.theta)?;
+    d.set_item("phi_rad", k.phi)?;
+    d.set_item("points_mm", points_out(py, points.to_vec())?)?;
+    d.set_item("axis", Array1::from_vec(axis.to_vec()).into_pyarray(py))?;
+    d.set_item("kinds", kinds.iter().map(|k| cvrepair::plan::export::kind_name(*k)).collect::<Vec<_>>())?;
+    Ok(d)
+}
+
+/// The generator's figures of `path` on `grid`: `max_gouge_mm`, `max_remaining_mm`,
+/// `uncovered_cells`, `layer_heights_mm`, `roughing_stepover_rad`, `finishing_stepover_rad`,
+/// `safe_radius_mm`, and `remaining_mm` (n_phi, n_x): stock left above nominal after the path.
+pub(crate) fn report_dict<'py>(py: Python<'py>, path: &toolpath::ToolPath, grid: &CylGrid) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("max_gouge_mm", path.max_gouge.max(0.0))?;
+    d.set_item("max_remaining_mm", path.max_remaining)?;
+    d.set_item("uncovered_cells", path.uncovered_cells)?;
+    d.set_item("layer_heights_mm", path.layer_heights.clone())?;
+    d.set_item("roughing_stepover_rad", path.roughing_dphi.clone())?;
+    d.set_item("finishing_stepover_rad", path.finishing_dphi)?;
+    d.set_item("safe_radius_mm", path.safe_radius)?;
+    d.set_item("remaining_mm", array2(py, path.remaining.clone(), (grid.n_phi, grid.n_x))?)?;
+    Ok(d)
 }
 
 /// A generated tool path (part frame) with its height field, kept native for collision checks.
@@ -188,15 +205,6 @@ pub struct PyToolPath {
     cutter: Cutter,
 }
 
-fn kind_name(k: MoveKind) -> &'static str {
-    match k {
-        MoveKind::LeadIn => "lead_in",
-        MoveKind::Cut => "cut",
-        MoveKind::LeadOut => "lead_out",
-        MoveKind::Link => "link",
-    }
-}
-
 #[pymethods]
 impl PyToolPath {
     /// Passes in cutting order: list of dicts with `layer`, `finishing`, `line`, `phi_rad`,
@@ -205,16 +213,7 @@ impl PyToolPath {
     fn passes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
         let out = PyList::empty(py);
         for p in &self.path.passes {
-            let d = PyDict::new(py);
-            d.set_item("layer", p.layer)?;
-            d.set_item("finishing", p.finishing)?;
-            d.set_item("line", p.line)?;
-            d.set_item("phi_rad", p.phi)?;
-            d.set_item("theta_rad", p.theta)?;
-            d.set_item("points_mm", points_array(py, &p.points)?)?;
-            d.set_item("axis", Array1::from_vec(p.axis.to_vec()).into_pyarray(py))?;
-            d.set_item("kinds", p.kinds.iter().map(|k| kind_name(*k)).collect::<Vec<_>>())?;
-            out.append(d)?;
+            out.append(pass_dict(py, PassKeys { layer: p.layer, finishing: p.finishing, line: p.line, theta: p.theta, phi: p.phi }, &p.points, p.axis, &p.kinds)?)?;
         }
         Ok(out)
     }
@@ -228,7 +227,7 @@ impl PyToolPath {
             let d = PyDict::new(py);
             d.set_item("from_pass", idx(l.from_pass))?;
             d.set_item("to_pass", idx(l.to_pass))?;
-            d.set_item("points_mm", points_array(py, &l.points)?)?;
+            d.set_item("points_mm", points_out(py, l.points.clone())?)?;
             d.set_item("theta_rad", Array1::from_vec(l.theta.clone()).into_pyarray(py))?;
             d.set_item("phi_rad", Array1::from_vec(l.phi.clone()).into_pyarray(py))?;
             out.append(d)?;
@@ -240,20 +239,7 @@ impl PyToolPath {
     /// `layer_heights_mm`, `roughing_stepover_rad`, `finishing_stepover_rad`, `safe_radius_mm`,
     /// and `remaining_mm` (n_phi, n_x): stock left above nominal after the path.
     fn report<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let p = &self.path;
-        let g = self.hf.grid;
-        let d = PyDict::new(py);
-        d.set_item("max_gouge_mm", p.max_gouge.max(0.0))?;
-        d.set_item("max_remaining_mm", p.max_remaining)?;
-        d.set_item("uncovered_cells", p.uncovered_cells)?;
-        d.set_item("layer_heights_mm", p.layer_heights.clone())?;
-        d.set_item("roughing_stepover_rad", p.roughing_dphi.clone())?;
-        d.set_item("finishing_stepover_rad", p.finishing_dphi)?;
-        d.set_item("safe_radius_mm", p.safe_radius)?;
-        let rem = Array2::from_shape_vec((g.n_phi, g.n_x), p.remaining.clone())
-            .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))?;
-        d.set_item("remaining_mm", rem.into_pyarray(py))?;
-        Ok(d)
+        report_dict(py, &self.path, &self.hf.grid)
     }
 
     /// Cutter (kind, radius, flute length) used to generate the path.
@@ -319,7 +305,7 @@ fn generate_toolpath(
         None => Matrix4::identity(),
     };
     let base = match robot_base_stage_mm {
-        Some(v) => Some(vec3(v, "robot_base_stage_mm")?),
+        Some(v) => Some(vec3(&v, "robot_base_stage_mm")?),
         None => None,
     };
     let params = PathParams {
@@ -364,7 +350,7 @@ pub(crate) fn obstacle_from(d: &Bound<'_, PyDict>) -> PyResult<Obstacle> {
     let frame = frame_of(&frame)?;
     let core = |r: cvrepair::Result<Obstacle>| r.map_err(crate::errors::to_py);
     if let Some(h) = get("box_half_extents_mm")? {
-        let h = vec3(h.extract()?, &format!("obstacle {name:?} box_half_extents_mm"))?;
+        let h = vec3(&h.extract::<Vec<f64>>()?, &format!("obstacle {name:?} box_half_extents_mm"))?;
         core(Obstacle::cuboid(&name, h, frame, pose))
     } else if let Some(c) = get("cylinder")? {
         let (hh, r): (f64, f64) = c.extract()?;

@@ -5,33 +5,15 @@
 //! [`run_detached`] and moves its outputs into numpy.
 
 use nalgebra::Matrix4;
-use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use cvrepair::icp::{self as core_icp, IcpParams, Kernel, Method};
 
-use crate::convert::{points_slice, transform};
+use crate::convert::{mat4_out, point_rows as rows, points_out, points_slice, transform};
 use crate::errors::{run_detached, InputError};
 use crate::mesh::PyMesh;
-
-/// Borrow an (N, 3) C-contiguous float64 array as rows.
-fn rows<'a>(arr: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<&'a [[f64; 3]]> {
-    Ok(points_slice(arr, what)?.as_chunks::<3>().0)
-}
-
-fn mat4_out<'py>(py: Python<'py>, m: &Matrix4<f64>) -> Bound<'py, PyArray2<f64>> {
-    Array2::from_shape_fn((4, 4), |(r, c)| m[(r, c)]).into_pyarray(py)
-}
-
-fn points_out<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let n = v.len();
-    Array2::from_shape_vec((n, 3), v.into_flattened())
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
-}
-
 /// A point-cloud registration target: a k-d tree and per-point unit normals, built once and
 /// reused by every `icp` call against it.
 ///

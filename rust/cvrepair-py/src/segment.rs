@@ -3,30 +3,23 @@
 //! Grids are (n_theta, n_x) numpy arrays (theta rad about +x of the part frame, x mm); points
 //! are given by their unwrapped coordinates. Heavy calls release the GIL.
 
-use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 use cvrepair::segment::{self as core, GridSpec, UnwrappedMap};
 
+use crate::convert::{array2, contiguous};
 use crate::errors::{run_detached, InputError};
-
-fn slice1<'a>(a: &'a PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
-    a.as_slice().map_err(|_| InputError::new_err(format!("{what}: expected a C-contiguous float64 array")))
-}
-
 fn grid_in<'a, T: numpy::Element>(a: &'a PyReadonlyArray2<'_, T>, shape: (usize, usize), what: &str) -> PyResult<&'a [T]> {
     let s = a.shape();
     if (s[0], s[1]) != shape {
         return Err(InputError::new_err(format!("{what}: shape ({}, {}); expected the grid's {:?}", s[0], s[1], shape)));
     }
-    a.as_slice().map_err(|_| InputError::new_err(format!("{what}: expected a C-contiguous array")))
+    contiguous(a, what)
 }
 
 fn grid_out<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, shape: (usize, usize)) -> PyResult<Bound<'py, PyArray2<T>>> {
-    Array2::from_shape_vec(shape, v)
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
+    array2(py, v, shape)
 }
 
 /// Points binned on the unwrapped (theta, x) grid of a turned part.
@@ -55,7 +48,7 @@ impl PyUnwrappedMap {
         dx_mm: f64,
     ) -> PyResult<Self> {
         let spec = GridSpec { n_theta, n_x, x0: x0_mm, dx: dx_mm };
-        let (t, xs, d, rr) = (slice1(&theta, "theta")?, slice1(&x, "x")?, slice1(&dev, "dev")?, slice1(&r, "r")?);
+        let (t, xs, d, rr) = (contiguous(&theta, "theta")?, contiguous(&x, "x")?, contiguous(&dev, "dev")?, contiguous(&r, "r")?);
         let inner = run_detached(py, "UnwrappedMap", || UnwrappedMap::new(spec, t, xs, d, rr))?;
         Ok(PyUnwrappedMap { inner })
     }
@@ -108,7 +101,7 @@ impl PyUnwrappedMap {
             return Err(InputError::new_err(format!("cells: index {bad} is negative")));
         }
         let c: Vec<usize> = c.iter().map(|v| *v as usize).collect();
-        let fb = slice1(&fallback, "fallback")?;
+        let fb = contiguous(&fallback, "fallback")?;
         let out = run_detached(py, "plane_heights", || self.inner.plane_heights(&c, r_ref, fb))?;
         Ok(out.into_pyarray(py))
     }

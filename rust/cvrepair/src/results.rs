@@ -865,48 +865,47 @@ mod finite {
         }
     }
 
-    impl ser::SerializeSeq for Compound<'_> {
-        type Ok = ();
-        type Error = Stop;
-        fn serialize_element<T: Serialize + ?Sized>(&mut self, value: &T) -> Result<(), Stop> {
-            let key = format!("[{}]", self.index);
-            self.index += 1;
-            self.element(key, value)
-        }
-        fn end(self) -> Result<(), Stop> {
-            Ok(())
-        }
+    /// Sequence-like compounds: each element is keyed by its index.
+    macro_rules! indexed_compound {
+        ($($kind:ident :: $method:ident),*) => {$(
+            impl ser::$kind for Compound<'_> {
+                type Ok = ();
+                type Error = Stop;
+                fn $method<T: Serialize + ?Sized>(&mut self, value: &T) -> Result<(), Stop> {
+                    let key = format!("[{}]", self.index);
+                    self.index += 1;
+                    self.element(key, value)
+                }
+                fn end(self) -> Result<(), Stop> {
+                    Ok(())
+                }
+            }
+        )*};
     }
-    impl ser::SerializeTuple for Compound<'_> {
-        type Ok = ();
-        type Error = Stop;
-        fn serialize_element<T: Serialize + ?Sized>(&mut self, value: &T) -> Result<(), Stop> {
-            ser::SerializeSeq::serialize_element(self, value)
-        }
-        fn end(self) -> Result<(), Stop> {
-            Ok(())
-        }
+    indexed_compound!(
+        SerializeSeq::serialize_element,
+        SerializeTuple::serialize_element,
+        SerializeTupleStruct::serialize_field,
+        SerializeTupleVariant::serialize_field
+    );
+
+    /// Struct-like compounds: each field is keyed by its name.
+    macro_rules! named_compound {
+        ($($kind:ident),*) => {$(
+            impl ser::$kind for Compound<'_> {
+                type Ok = ();
+                type Error = Stop;
+                fn serialize_field<T: Serialize + ?Sized>(&mut self, key: &'static str, value: &T) -> Result<(), Stop> {
+                    self.element(key.to_string(), value)
+                }
+                fn end(self) -> Result<(), Stop> {
+                    Ok(())
+                }
+            }
+        )*};
     }
-    impl ser::SerializeTupleStruct for Compound<'_> {
-        type Ok = ();
-        type Error = Stop;
-        fn serialize_field<T: Serialize + ?Sized>(&mut self, value: &T) -> Result<(), Stop> {
-            ser::SerializeSeq::serialize_element(self, value)
-        }
-        fn end(self) -> Result<(), Stop> {
-            Ok(())
-        }
-    }
-    impl ser::SerializeTupleVariant for Compound<'_> {
-        type Ok = ();
-        type Error = Stop;
-        fn serialize_field<T: Serialize + ?Sized>(&mut self, value: &T) -> Result<(), Stop> {
-            ser::SerializeSeq::serialize_element(self, value)
-        }
-        fn end(self) -> Result<(), Stop> {
-            Ok(())
-        }
-    }
+    named_compound!(SerializeStruct, SerializeStructVariant);
+
     impl ser::SerializeMap for Compound<'_> {
         type Ok = ();
         type Error = Stop;
@@ -928,25 +927,22 @@ mod finite {
             Ok(())
         }
     }
-    impl ser::SerializeStruct for Compound<'_> {
-        type Ok = ();
-        type Error = Stop;
-        fn serialize_field<T: Serialize + ?Sized>(&mut self, key: &'static str, value: &T) -> Result<(), Stop> {
-            self.element(key.to_string(), value)
-        }
-        fn end(self) -> Result<(), Stop> {
-            Ok(())
-        }
+    /// Values that hold no float.
+    macro_rules! nothing_to_check {
+        ($($method:ident($($arg:ty),*)),*) => {$(
+            fn $method(self, $(_: $arg),*) -> Result<(), Stop> {
+                Ok(())
+            }
+        )*};
     }
-    impl ser::SerializeStructVariant for Compound<'_> {
-        type Ok = ();
-        type Error = Stop;
-        fn serialize_field<T: Serialize + ?Sized>(&mut self, key: &'static str, value: &T) -> Result<(), Stop> {
-            self.element(key.to_string(), value)
-        }
-        fn end(self) -> Result<(), Stop> {
-            Ok(())
-        }
+
+    /// Every compound starts the same walk.
+    macro_rules! compound {
+        ($a:lifetime; $($method:ident($($arg:ty),*)),*) => {$(
+            fn $method(self, $(_: $arg),*) -> Result<Compound<$a>, Stop> {
+                Ok(Compound { finder: self, index: 0 })
+            }
+        )*};
     }
 
     impl<'a> ser::Serializer for &'a mut Finder {
@@ -960,62 +956,20 @@ mod finite {
         type SerializeStruct = Compound<'a>;
         type SerializeStructVariant = Compound<'a>;
 
-        fn serialize_bool(self, _: bool) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_i8(self, _: i8) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_i16(self, _: i16) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_i32(self, _: i32) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_i64(self, _: i64) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_u8(self, _: u8) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_u16(self, _: u16) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_u32(self, _: u32) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_u64(self, _: u64) -> Result<(), Stop> {
-            Ok(())
-        }
+        nothing_to_check!(
+            serialize_bool(bool), serialize_i8(i8), serialize_i16(i16), serialize_i32(i32), serialize_i64(i64),
+            serialize_u8(u8), serialize_u16(u16), serialize_u32(u32), serialize_u64(u64), serialize_char(char),
+            serialize_str(&str), serialize_bytes(&[u8]), serialize_none(), serialize_unit(),
+            serialize_unit_struct(&'static str), serialize_unit_variant(&'static str, u32, &'static str)
+        );
         fn serialize_f32(self, v: f32) -> Result<(), Stop> {
             self.float(f64::from(v))
         }
         fn serialize_f64(self, v: f64) -> Result<(), Stop> {
             self.float(v)
         }
-        fn serialize_char(self, _: char) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_str(self, _: &str) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_bytes(self, _: &[u8]) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_none(self) -> Result<(), Stop> {
-            Ok(())
-        }
         fn serialize_some<T: Serialize + ?Sized>(self, value: &T) -> Result<(), Stop> {
             value.serialize(self)
-        }
-        fn serialize_unit(self) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_unit_struct(self, _: &'static str) -> Result<(), Stop> {
-            Ok(())
-        }
-        fn serialize_unit_variant(self, _: &'static str, _: u32, _: &'static str) -> Result<(), Stop> {
-            Ok(())
         }
         fn serialize_newtype_struct<T: Serialize + ?Sized>(self, _: &'static str, value: &T) -> Result<(), Stop> {
             value.serialize(self)
@@ -1032,27 +986,12 @@ mod finite {
             self.path.pop();
             r
         }
-        fn serialize_seq(self, _: Option<usize>) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
-        fn serialize_tuple(self, _: usize) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
-        fn serialize_tuple_struct(self, _: &'static str, _: usize) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
-        fn serialize_tuple_variant(self, _: &'static str, _: u32, _: &'static str, _: usize) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
-        fn serialize_map(self, _: Option<usize>) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
-        fn serialize_struct(self, _: &'static str, _: usize) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
-        fn serialize_struct_variant(self, _: &'static str, _: u32, _: &'static str, _: usize) -> Result<Compound<'a>, Stop> {
-            Ok(Compound { finder: self, index: 0 })
-        }
+        compound!(
+            'a;
+            serialize_seq(Option<usize>), serialize_tuple(usize), serialize_tuple_struct(&'static str, usize),
+            serialize_tuple_variant(&'static str, u32, &'static str, usize), serialize_map(Option<usize>),
+            serialize_struct(&'static str, usize), serialize_struct_variant(&'static str, u32, &'static str, usize)
+        );
     }
 }
 

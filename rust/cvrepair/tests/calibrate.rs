@@ -249,12 +249,12 @@ fn noise_free_profiles_give_the_truth() {
     // float32 profiles carry ~5e-6 mm of rounding at 80 mm: the estimates match to well below
     // anything a noisy scan could resolve.
     check_close("radius", cal.radius_mm, RADIUS, 2e-5);
-    check_close("alpha_rc", cal.alpha_rc_deg.unwrap(), alpha_rc_deg(), 2e-4);
-    check_close("d_rc", cal.d_rc_mm.unwrap(), d_rc_mm(), 2e-4);
+    check_close("alpha_rc", cal.axis.alpha_rc_deg.unwrap(), alpha_rc_deg(), 2e-4);
+    check_close("d_rc", cal.axis.d_rc_mm.unwrap(), d_rc_mm(), 2e-4);
     for (k, t) in c.cross_true.iter().enumerate() {
         let sk = crossing(t);
         let e = (CENTRE[0] + CENTRE[2] * sk).hypot(CENTRE[1] + CENTRE[3] * sk);
-        check_close(&format!("eccentricity {k}"), cal.eccentricity_mm[k], e, 2e-5);
+        check_close(&format!("eccentricity {k}"), cal.axis.eccentricity_mm[k], e, 2e-5);
     }
     let xs = cal.mounts.get("cross-section slide").unwrap();
     check_close("cross-section laser tilt", xs.laser_tilt_deg, laser_normal_tilt_deg(&c.cross_true[0]), 2e-3);
@@ -280,13 +280,13 @@ fn noisy_profiles_give_the_truth_within_the_reported_std() {
     assert!(cal.radius_mm_std > 0.3 * sigma / n_cross.sqrt() && cal.radius_mm_std < 30.0 * sigma / n_cross.sqrt(),
             "radius std {} for sigma / sqrt(N) = {}", cal.radius_mm_std, sigma / n_cross.sqrt());
     check_close("radius", cal.radius_mm, RADIUS, 4.0 * cal.radius_mm_std);
-    check_close("alpha_rc", cal.alpha_rc_deg.unwrap(), alpha_rc_deg(), 4.0 * cal.alpha_rc_deg_std.unwrap());
-    check_close("d_rc", cal.d_rc_mm.unwrap(), d_rc_mm(), 4.0 * cal.d_rc_mm_std.unwrap());
-    assert!(cal.alpha_rc_deg_std.unwrap() < 0.01 && cal.d_rc_mm_std.unwrap() < 0.01);
+    check_close("alpha_rc", cal.axis.alpha_rc_deg.unwrap(), alpha_rc_deg(), 4.0 * cal.axis.alpha_rc_deg_std.unwrap());
+    check_close("d_rc", cal.axis.d_rc_mm.unwrap(), d_rc_mm(), 4.0 * cal.axis.d_rc_mm_std.unwrap());
+    assert!(cal.axis.alpha_rc_deg_std.unwrap() < 0.01 && cal.axis.d_rc_mm_std.unwrap() < 0.01);
     for (k, t) in c.cross_true.iter().enumerate() {
         let sk = crossing(t);
         let e = (CENTRE[0] + CENTRE[2] * sk).hypot(CENTRE[1] + CENTRE[3] * sk);
-        check_close(&format!("eccentricity {k}"), cal.eccentricity_mm[k], e, 4.0 * cal.eccentricity_mm_std[k]);
+        check_close(&format!("eccentricity {k}"), cal.axis.eccentricity_mm[k], e, 4.0 * cal.axis.eccentricity_mm_std[k]);
     }
     let xs = cal.mounts.get("cross-section slide").unwrap();
     check_close("cross-section tilt", xs.laser_tilt_deg, laser_normal_tilt_deg(&c.cross_true[0]), 4.0 * xs.laser_tilt_deg_std);
@@ -315,14 +315,14 @@ fn one_station_reports_no_alpha_rc_and_says_why() {
     // single station holds at 0, and its fit is refused for that (its residual is not noise).
     let s = make_scans(&c, 0.01, 1, 1.0);
     let cal = run_mounts(&s, 1, 0.01, &CalibrateParams::default(), 1).unwrap();
-    assert!(!cal.alpha_rc_observable && cal.alpha_rc_deg.is_none() && cal.d_rc_mm.is_none());
+    assert!(!cal.alpha_rc_observable && cal.axis.alpha_rc_deg.is_none() && cal.axis.d_rc_mm.is_none());
     assert!(cal.notes.iter().any(|n| n.contains("single cross-section station")), "{:?}", cal.notes);
     let e = (CENTRE[0] + CENTRE[2] * crossing(&c.cross_true[0])).hypot(CENTRE[1] + CENTRE[3] * crossing(&c.cross_true[0]));
     // The cylinder is held parallel to the axis; the true one is tilted by alpha_rc, which a
     // laser plane tilted by t against the axis sees as a centre shift of about R tan(alpha_rc)
     // sin(t) (0.0013 mm here) that the eccentricity's std does not carry.
     let held_w = RADIUS * alpha_rc_deg().to_radians().tan() * laser_normal_tilt_deg(&c.cross_true[0]).to_radians().sin();
-    check_close("eccentricity", cal.eccentricity_mm[0], e, 4.0 * cal.eccentricity_mm_std[0] + held_w);
+    check_close("eccentricity", cal.axis.eccentricity_mm[0], e, 4.0 * cal.axis.eccentricity_mm_std[0] + held_w);
     let params = CalibrateParams { require_alpha_rc: true, ..CalibrateParams::default() };
     match run_mounts(&s, 1, 0.01, &params, 1) {
         Err(Error::Refused(r)) => assert_eq!(r.reason, "alpha_rc_unobservable"),

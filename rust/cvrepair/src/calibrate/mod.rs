@@ -425,18 +425,15 @@ pub struct StationRecord {
     pub rms_mm: Vec<f64>,
 }
 
-/// The joint estimator's cylinder figures.
+/// The standard's cylinder axis against the rotation axis, as the joint estimator measures it
+/// (docs/calibration.md): keys at the level of the record that holds them.
 #[derive(Debug, Clone, Serialize)]
-pub struct JointRecord {
-    /// Radius, mm.
-    pub radius_mm: f64,
-    /// Its std.
-    pub radius_mm_std: f64,
-    /// alpha_rc, deg (None with one station).
+pub struct AxisFigures {
+    /// alpha_rc, the angle between the two axes, deg (None with one station: not observable).
     pub alpha_rc_deg: Option<f64>,
     /// Its std.
     pub alpha_rc_deg_std: Option<f64>,
-    /// d_rc, mm (None with one station).
+    /// d_rc, the distance between the two axes, mm (None with one station).
     pub d_rc_mm: Option<f64>,
     /// Its std.
     pub d_rc_mm_std: Option<f64>,
@@ -444,6 +441,18 @@ pub struct JointRecord {
     pub eccentricity_mm: Vec<f64>,
     /// Its std.
     pub eccentricity_mm_std: Vec<f64>,
+}
+
+/// The joint estimator's cylinder figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct JointRecord {
+    /// Radius, mm.
+    pub radius_mm: f64,
+    /// Its std.
+    pub radius_mm_std: f64,
+    /// The standard's axis against the rotation axis.
+    #[serde(flatten)]
+    pub axis: AxisFigures,
     /// Eccentricity at x_S = 0, mm.
     pub eccentricity_at_s0_mm: f64,
     /// Its std.
@@ -505,18 +514,9 @@ pub struct Calibration {
     pub T_stage_part0_std: [[f64; 4]; 4],
     /// Two or more stations.
     pub alpha_rc_observable: bool,
-    /// alpha_rc, deg.
-    pub alpha_rc_deg: Option<f64>,
-    /// Its std.
-    pub alpha_rc_deg_std: Option<f64>,
-    /// d_rc, mm.
-    pub d_rc_mm: Option<f64>,
-    /// Its std.
-    pub d_rc_mm_std: Option<f64>,
-    /// Eccentricity per station, mm.
-    pub eccentricity_mm: Vec<f64>,
-    /// Its std.
-    pub eccentricity_mm_std: Vec<f64>,
+    /// The standard's axis against the rotation axis (the joint estimator's).
+    #[serde(flatten)]
+    pub axis: AxisFigures,
     /// x_S of each station's laser plane on the axis, mm.
     pub eccentricity_station_x_mm: Vec<f64>,
     /// Eccentricity at x_S = 0, mm.
@@ -851,12 +851,14 @@ pub fn calibrate(scans: &[ScanInput<'_>], radius_mm: f64, params: &CalibratePara
     let joint = JointRecord {
         radius_mm: scalar(vals, "radius_mm"),
         radius_mm_std: scalar(sd, "radius_mm"),
-        alpha_rc_deg: opt(alpha_ok, scalar(vals, "alpha_rc_deg")),
-        alpha_rc_deg_std: opt(alpha_ok, scalar(sd, "alpha_rc_deg")),
-        d_rc_mm: opt(alpha_ok, scalar(vals, "d_rc_mm")),
-        d_rc_mm_std: opt(alpha_ok, scalar(sd, "d_rc_mm")),
-        eccentricity_mm: vals["eccentricity_mm"].clone(),
-        eccentricity_mm_std: sd["eccentricity_mm"].clone(),
+        axis: AxisFigures {
+            alpha_rc_deg: opt(alpha_ok, scalar(vals, "alpha_rc_deg")),
+            alpha_rc_deg_std: opt(alpha_ok, scalar(sd, "alpha_rc_deg")),
+            d_rc_mm: opt(alpha_ok, scalar(vals, "d_rc_mm")),
+            d_rc_mm_std: opt(alpha_ok, scalar(sd, "d_rc_mm")),
+            eccentricity_mm: vals["eccentricity_mm"].clone(),
+            eccentricity_mm_std: sd["eccentricity_mm"].clone(),
+        },
         eccentricity_at_s0_mm: scalar(vals, "eccentricity_at_s0_mm"),
         eccentricity_at_s0_mm_std: scalar(sd, "eccentricity_at_s0_mm"),
         laser_tilt_deg: scalar(vals, "laser_tilt_deg"),
@@ -877,12 +879,7 @@ pub fn calibrate(scans: &[ScanInput<'_>], radius_mm: f64, params: &CalibratePara
         T_stage_part0: mat(vals, "T_stage_part0"),
         T_stage_part0_std: mat(sd, "T_stage_part0"),
         alpha_rc_observable: alpha_ok,
-        alpha_rc_deg: joint.alpha_rc_deg,
-        alpha_rc_deg_std: joint.alpha_rc_deg_std,
-        d_rc_mm: joint.d_rc_mm,
-        d_rc_mm_std: joint.d_rc_mm_std,
-        eccentricity_mm: joint.eccentricity_mm.clone(),
-        eccentricity_mm_std: joint.eccentricity_mm_std.clone(),
+        axis: joint.axis.clone(),
         eccentricity_station_x_mm: vals["station_x_mm"].clone(),
         eccentricity_at_s0_mm: joint.eccentricity_at_s0_mm,
         eccentricity_at_s0_mm_std: joint.eccentricity_at_s0_mm_std,
