@@ -76,3 +76,20 @@ def clay_lump_defect_points(lump) -> np.ndarray:
     (x0, th0) = SimConfig.preset_config("paper").parts.lump_centre
     near = (np.abs(pts[:, 0] - x0) < 16) & (np.abs(np.arctan2(pts[:, 2], pts[:, 1]) - th0) < 0.5)
     return pts[(dev > 0.3) & near]
+
+
+def blob_field(h0: float, sig: float = 5.0, x_c: float = 60.0, phi_c: float = math.pi / 2, grid: float = 0.4,
+               radius: float = 25.0):
+    """A Gaussian bump of height ``h0`` mm and width ``sig`` mm centred at ``(phi_c, x_c)`` on a
+    cylinder of ``radius`` mm, as a ``HeightFieldInput`` on a ``grid`` mm square grid (excess
+    below 0.01 mm cut to 0)."""
+    from cvrepair_rs.plan import HeightFieldInput
+
+    pad = 4 * sig + 14
+    dphi = grid / radius
+    phis = np.arange(phi_c - pad / radius, phi_c + pad / radius, dphi)
+    xs = np.arange(x_c - pad, x_c + pad, grid)
+    PH, X = np.meshgrid(phis, xs, indexing="ij")
+    h = h0 * np.exp(-(((PH - phi_c) * radius) ** 2 + (X - x_c) ** 2) / (2 * sig**2))
+    h[h < 0.01] = 0.0
+    return HeightFieldInput(phis[0], dphi, xs[0], grid, np.full(h.shape, radius), h)

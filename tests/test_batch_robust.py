@@ -28,7 +28,7 @@ from cvrepair_rs import ArchiveError, CalibrationError, CvRepairError, InputErro
 from cvrepair_rs.batch import ArchiveResult, BatchSettings, read_records, run_batch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_batch_core import (count_points, expected_points, minimal_calibration,  # noqa: E402
+from test_batch_core import (cell, count_points, expected_points,  # noqa: E402,F401
                              write_standin)
 
 TESTS = Path(__file__).parent
@@ -54,14 +54,6 @@ def nan_or_panic(path: str, settings: BatchSettings) -> ArchiveResult:
         result.n_points = "many"  # type: ignore[assignment]
     return result
 
-
-@pytest.fixture()
-def cell(tmp_path: Path) -> dict[str, Path]:
-    calib = tmp_path / "calibration.json"
-    calib.write_text(json.dumps(minimal_calibration(25.0)))
-    cad = tmp_path / "part.stl"
-    cad.write_text("solid p\nendsolid p\n")
-    return {"calibration": calib, "cad": cad}
 
 
 def make_scans(folder: Path, seeds: range) -> Path:

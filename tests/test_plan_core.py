@@ -13,7 +13,7 @@ from cvrepair_rs import _native
 from cvrepair_rs.errors import InputError, PlanningError
 from cvrepair_rs.frames import Ry
 from cvrepair_rs.plan import HeightFieldInput, PlanParams, plan_height_field
-from plan_checks import lowest_cutter_radius, remaining_after
+from plan_checks import blob_field, lowest_cutter_radius, remaining_after
 
 R = 25.0
 
@@ -71,20 +71,9 @@ def _cylinder_cad(length: float = 120.0) -> trimesh.Trimesh:
     return m
 
 
-def _blob_field(h0: float, sig: float, x_c: float, phi_c: float = math.pi / 2, grid: float = 0.4) -> HeightFieldInput:
-    pad = 4 * sig + 14
-    dphi = grid / R
-    phis = np.arange(phi_c - pad / R, phi_c + pad / R, dphi)
-    xs = np.arange(x_c - pad, x_c + pad, grid)
-    PH, X = np.meshgrid(phis, xs, indexing="ij")
-    h = h0 * np.exp(-(((PH - phi_c) * R) ** 2 + (X - x_c) ** 2) / (2 * sig**2))
-    h[h < 0.01] = 0.0
-    return HeightFieldInput(phis[0], dphi, xs[0], grid, np.full(h.shape, R), h)
-
-
 @pytest.mark.parametrize("kind", ["flat", "ball"])
 def test_blob_path_covers_the_excess_and_never_gouges(kind: str) -> None:
-    hf = _blob_field(h0=9.0, sig=5.0, x_c=60.0)
+    hf = blob_field(h0=9.0, sig=5.0, x_c=60.0)
     p = PlanParams(cutter_kind=kind)
     tp = plan_height_field(hf, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4),
                            T_stage_part0=np.eye(4), params=p)
@@ -103,14 +92,14 @@ def test_blob_path_covers_the_excess_and_never_gouges(kind: str) -> None:
 
 
 def test_a_defect_at_the_chuck_cannot_be_reached() -> None:
-    hf = _blob_field(h0=3.0, sig=3.0, x_c=4.0)
+    hf = blob_field(h0=3.0, sig=3.0, x_c=4.0)
     with pytest.raises(PlanningError, match="cannot reach"):
         plan_height_field(hf, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4),
                           T_stage_part0=np.eye(4))
 
 
 def test_bad_height_fields_and_parameters_are_named() -> None:
-    hf = _blob_field(h0=3.0, sig=3.0, x_c=60.0)
+    hf = blob_field(h0=3.0, sig=3.0, x_c=60.0)
     bad = HeightFieldInput(hf.phi0, hf.dphi, hf.x0, hf.dx, hf.nominal_radius_mm, -hf.excess_mm - 1.0)
     with pytest.raises(InputError, match="excess"):
         plan_height_field(bad, cad_mesh=_cylinder_cad(), T_robot_table=np.eye(4), T_table_stage=np.eye(4), T_stage_part0=np.eye(4))

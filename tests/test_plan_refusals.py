@@ -20,7 +20,7 @@ from cvrepair_rs.frames import Ry
 from cvrepair_rs.io import load_mesh, write_json, write_ply, write_stl
 from cvrepair_rs.plan import HeightFieldInput, NothingToCut, PlanParams, plan, plan_height_field
 
-from plan_checks import clay_lump_defect_points
+from plan_checks import blob_field, clay_lump_defect_points
 
 R = 25.0
 runner = CliRunner()
@@ -31,17 +31,6 @@ def _cylinder_cad(length: float = 120.0) -> trimesh.Trimesh:
     m.apply_transform(Ry(math.pi / 2))
     m.apply_translation([length / 2, 0, 0])
     return m
-
-
-def _blob_field(h0: float, sig: float = 5.0, x_c: float = 60.0, grid: float = 0.4) -> HeightFieldInput:
-    phi_c, pad = math.pi / 2, 4 * sig + 14
-    dphi = grid / R
-    phis = np.arange(phi_c - pad / R, phi_c + pad / R, dphi)
-    xs = np.arange(x_c - pad, x_c + pad, grid)
-    PH, X = np.meshgrid(phis, xs, indexing="ij")
-    h = h0 * np.exp(-(((PH - phi_c) * R) ** 2 + (X - x_c) ** 2) / (2 * sig**2))
-    h[h < 0.01] = 0.0
-    return HeightFieldInput(phis[0], dphi, xs[0], grid, np.full(h.shape, R), h)
 
 
 def _plan_field(hf, **kw):
@@ -122,7 +111,7 @@ def test_a_tiny_layer_depth_is_refused_before_any_path_is_generated(lump_files, 
 def test_pass_count_estimate_matches_the_generator(kind):
     """The up-front count is the generator's own on a 9 mm blob (2 roughing layers and the
     cusp-limited finishing layer): a cap one below the real count refuses, the real count passes."""
-    hf = _blob_field(9.0)
+    hf = blob_field(9.0)
     tp = _plan_field(hf, cutter_kind=kind)
     n = len(tp.passes)
     assert n > 20
@@ -132,7 +121,7 @@ def test_pass_count_estimate_matches_the_generator(kind):
 
 
 def test_nothing_to_cut_is_structured():
-    hf = _blob_field(0.04)  # below the 0.05 mm coverage tolerance everywhere
+    hf = blob_field(0.04)  # below the 0.05 mm coverage tolerance everywhere
     with pytest.raises(NothingToCut) as info:
         _plan_field(hf)
     assert info.value.reason == NothingToCut.BELOW_COVERAGE_TOLERANCE
