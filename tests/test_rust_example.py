@@ -107,6 +107,33 @@ def test_the_rust_example_writes_the_defects_json_of_cvrepair_identify(clay_lump
     assert rs["files"] == [d["point_cloud"]]
 
 
+def test_the_rust_example_reads_the_params_file_of_cvrepair_identify(clay_lump, tmp_path):
+    """The same --params file (the [identify] section with [identify.icp], as JSON) gives the same
+    defects.json from both programs, and it takes effect: a seed threshold above the lump's
+    height leaves no defect."""
+    folder, scan, calib, work = clay_lump
+    archive_path, cad = folder / "clay_lump.h5", folder / "pipe.stl"
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"identify": {"k_sigma": 6.0, "grow_k_sigma": 2.5,
+                                               "icp": {"max_iterations": 40, "normal_compatibility_deg": 40.0,
+                                                       "max_points": 20000, "per_point_distances": False}}}))
+    r = CliRunner().invoke(app, ["identify", str(archive_path), "--calibration", str(calib), "--cad", str(cad),
+                                 "--params", str(params), "--out", str(tmp_path / "py")])
+    assert r.exit_code == 0, r.output
+    run = subprocess.run([str(example_binary()), str(archive_path), "--calibration", str(calib), "--cad", str(cad),
+                          "--params", str(params), "--out", str(tmp_path / "rs")], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    py = json.loads((tmp_path / "py" / "defects.json").read_text())
+    rs = json.loads((tmp_path / "rs" / "defects.json").read_text())
+    assert compare(py, rs) == []
+    high = tmp_path / "high.json"
+    high.write_text(json.dumps({"identify": {"k_sigma": 1e4}}))
+    run = subprocess.run([str(example_binary()), str(archive_path), "--calibration", str(calib), "--cad", str(cad),
+                          "--params", str(high), "--out", str(tmp_path / "rs_high")], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    assert json.loads((tmp_path / "rs_high" / "defects.json").read_text())["defects"] == []
+
+
 def test_the_rust_example_refuses_bad_input_as_the_cli_does(clay_lump, tmp_path):
     folder, scan, calib, work = clay_lump
     exe = example_binary()
@@ -125,4 +152,10 @@ def test_the_rust_example_refuses_bad_input_as_the_cli_does(clay_lump, tmp_path)
     (tmp_path / "trunc.h5").write_bytes((folder / "clay_lump.h5").read_bytes()[:5000])
     r = run(tmp_path / "trunc.h5", "--calibration", calib, "--out", tmp_path / "o")
     assert r.returncode == 2 and "error: ArchiveError:" in r.stderr and "trunc.h5" in r.stderr, r.stderr
+    (tmp_path / "typo.json").write_text(json.dumps({"identify": {"icp": {"rotation_tolerance": 1e-5}}}))
+    r = run(folder / "clay_lump.h5", "--calibration", calib, "--params", tmp_path / "typo.json", "--out", tmp_path / "o")
+    assert r.returncode == 2 and "typo.json" in r.stderr and "unknown field `rotation_tolerance`" in r.stderr, r.stderr
+    (tmp_path / "p.toml").write_text("[identify]\nk_sigma = 5.0\n")
+    r = run(folder / "clay_lump.h5", "--calibration", calib, "--params", tmp_path / "p.toml", "--out", tmp_path / "o")
+    assert r.returncode == 2 and "p.toml" in r.stderr and "as JSON" in r.stderr, r.stderr
     assert not (tmp_path / "o").exists()

@@ -4,7 +4,7 @@
 //! ```text
 //! cargo run --release -p cvrepair --features hdf5 --example identify -- \
 //!     ARCHIVE --calibration calibration.json --cad part.stl --out DIR \
-//!     [--allow-nominal] [--k-sigma 5] [--min-area-mm2 2]
+//!     [--allow-nominal] [--params params.json] [--k-sigma 5] [--min-area-mm2 2]
 //! ```
 //!
 //! Steps (frames and units per `docs/conventions.md`: mm, rad, `T_a_b` maps b to a):
@@ -17,6 +17,11 @@
 //!    and run the identify stage ([`cvrepair::identify::identify`]): registration, signed
 //!    deviation, segmentation, figures;
 //! 5. write `DIR/defects.json` (atomic, no NaN) and one `defect_NN.ply` per defect.
+//!
+//! `--params FILE` takes the `[identify]` section (with `[identify.icp]`) that
+//! `cvrepair config --dump` prints, as JSON (`{"identify": {...}}`; other sections are ignored);
+//! `--k-sigma` and `--min-area-mm2` override it. A TOML file is refused by name: this example links
+//! no TOML parser.
 //!
 //! Bad input prints `error: <Class>: <message>` and exits with status 2, as the CLI does.
 
@@ -40,17 +45,18 @@ struct Args {
     cad: Option<PathBuf>,
     out: PathBuf,
     allow_nominal: bool,
+    params: Option<PathBuf>,
     k_sigma: Option<f64>,
     min_area_mm2: Option<f64>,
 }
 
 const USAGE: &str = "usage: identify ARCHIVE --calibration calibration.json [--cad part.stl] --out DIR \
-[--allow-nominal] [--k-sigma K] [--min-area-mm2 A]";
+[--allow-nominal] [--params FILE.json] [--k-sigma K] [--min-area-mm2 A]";
 
 fn parse_args() -> Result<Args, Error> {
     let mut it = std::env::args().skip(1);
     let (mut archive, mut calibration, mut cad, mut out) = (None, None, None, None);
-    let (mut allow_nominal, mut k_sigma, mut min_area_mm2) = (false, None, None);
+    let (mut allow_nominal, mut params, mut k_sigma, mut min_area_mm2) = (false, None, None, None);
     let number = |flag: &str, v: Option<String>| -> Result<f64, Error> {
         let text = v.ok_or_else(|| Error::input(format!("{flag}: expected a number after it; {USAGE}")))?;
         text.parse::<f64>()
@@ -64,6 +70,7 @@ fn parse_args() -> Result<Args, Error> {
             "--cad" => cad = it.next().map(PathBuf::from),
             "--out" => out = it.next().map(PathBuf::from),
             "--allow-nominal" => allow_nominal = true,
+            "--params" => params = it.next().map(PathBuf::from),
             "--k-sigma" => k_sigma = Some(number("--k-sigma", it.next())?),
             "--min-area-mm2" => min_area_mm2 = Some(number("--min-area-mm2", it.next())?),
             "-h" | "--help" => return Err(Error::input(USAGE)),
@@ -79,7 +86,7 @@ fn parse_args() -> Result<Args, Error> {
             "--calibration: missing; the scanner and stage poses come from calibration.json (pass --allow-nominal to accept the archive's nominal poses)",
         ));
     }
-    Ok(Args { archive, calibration, cad, out, allow_nominal, k_sigma, min_area_mm2 })
+    Ok(Args { archive, calibration, cad, out, allow_nominal, params, k_sigma, min_area_mm2 })
 }
 
 /// The Python class a core error is raised as (the CLI prints it).
@@ -179,7 +186,10 @@ fn run(args: Args) -> Result<usize, Error> {
         args.allow_nominal,
     )?;
 
-    let mut params = IdentifyParams::default();
+    let mut params = match &args.params {
+        Some(path) => read_identify_params(path)?,
+        None => IdentifyParams::default(),
+    };
     if let Some(k) = args.k_sigma {
         params.k_sigma = k;
     }
@@ -326,3 +336,30 @@ fn main() -> ExitCode {
         }
     }
 }
+
+/// The `[identify]` section of a `--params` file (JSON with the sections `cvrepair config --dump`
+/// prints); a missing section is the defaults. Unknown keys, wrong types and NaN are refused
+/// naming the file (serde_json reads no NaN; the section denies unknown fields).
+fn read_identify_params(path: &Path) -> Result<IdentifyParams, Error> {
+    let shown = path.display();
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("toml")) {
+        return Err(Error::input(format!(
+            "--params {shown}: TOML is not read by this example (it links no TOML parser); give the same sections as JSON, e.g. {{\"identify\": {{\"k_sigma\": 5.0}}}}"
+        )));
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::input(format!("--params {shown}: cannot read the parameter file ({e})")))?;
+    let doc: Value = serde_json::from_str(&text).map_err(|e| Error::input(format!("--params {shown}: not valid JSON ({e})")))?;
+    let Value::Object(sections) = doc else {
+        return Err(Error::input(format!("--params {shown}: expected an object of sections at the top level")));
+    };
+    match sections.get("identify") {
+        None => Ok(IdentifyParams::default()),
+        Some(section) => {
+            let params: IdentifyParams = serde_json::from_value(section.clone())
+                .map_err(|e| Error::input(format!("--params {shown}: [identify]: {e}")))?;
+            params.validate().map_err(|e| Error::input(format!("--params {shown}: [identify]: {e}")))?;
+            Ok(params)
+        }
+    }
+}
+
