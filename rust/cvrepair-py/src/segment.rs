@@ -3,31 +3,24 @@
 //! Fields are (n_phi, n_x) numpy arrays on a full-turn CylGrid (azimuth phi rad about +x of the
 //! part frame, x mm); points are given by their unwrapped coordinates. Heavy calls release the GIL.
 
-use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 use cvrepair::grid::CylGrid;
 use cvrepair::segment::{self as core, UnwrappedMap};
 
+use crate::convert::{array2, contiguous};
 use crate::errors::{run_detached, InputError};
-
-fn slice1<'a>(a: &'a PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
-    a.as_slice().map_err(|_| InputError::new_err(format!("{what}: expected a C-contiguous float64 array")))
-}
-
 fn grid_in<'a, T: numpy::Element>(a: &'a PyReadonlyArray2<'_, T>, shape: (usize, usize), what: &str) -> PyResult<&'a [T]> {
     let s = a.shape();
     if (s[0], s[1]) != shape {
         return Err(InputError::new_err(format!("{what}: shape ({}, {}); expected the grid's {:?}", s[0], s[1], shape)));
     }
-    a.as_slice().map_err(|_| InputError::new_err(format!("{what}: expected a C-contiguous array")))
+    contiguous(a, what)
 }
 
 fn grid_out<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, shape: (usize, usize)) -> PyResult<Bound<'py, PyArray2<T>>> {
-    Array2::from_shape_vec(shape, v)
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| crate::errors::CvRepairError::new_err(format!("internal shape error: {e}")))
+    array2(py, v, shape)
 }
 
 /// Points binned on the unwrapped (phi, x) grid of a turned part.
@@ -54,7 +47,7 @@ impl PyUnwrappedMap {
         grid: (f64, f64, usize, f64, f64, usize),
     ) -> PyResult<Self> {
         let grid = CylGrid { phi0: grid.0, dphi: grid.1, n_phi: grid.2, x0: grid.3, dx: grid.4, n_x: grid.5 };
-        let (t, xs, d, rr) = (slice1(&phi, "phi")?, slice1(&x, "x")?, slice1(&dev, "dev")?, slice1(&r, "r")?);
+        let (t, xs, d, rr) = (contiguous(&phi, "phi")?, contiguous(&x, "x")?, contiguous(&dev, "dev")?, contiguous(&r, "r")?);
         let inner = run_detached(py, "UnwrappedMap", || UnwrappedMap::new(grid, t, xs, d, rr))?;
         Ok(PyUnwrappedMap { inner })
     }
@@ -107,7 +100,7 @@ impl PyUnwrappedMap {
             return Err(InputError::new_err(format!("cells: index {bad} is negative")));
         }
         let c: Vec<usize> = c.iter().map(|v| *v as usize).collect();
-        let fb = slice1(&fallback, "fallback")?;
+        let fb = contiguous(&fallback, "fallback")?;
         let out = run_detached(py, "plane_heights", || self.inner.plane_heights(&c, r_ref, fb))?;
         Ok(out.into_pyarray(py))
     }

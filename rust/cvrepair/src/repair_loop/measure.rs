@@ -24,7 +24,7 @@ use std::f64::consts::{PI, TAU};
 
 use crate::error::{Error, Result};
 use crate::grid::CylGrid;
-use crate::identify::sampling::median;
+use crate::numeric::median_in_place as median;
 
 /// How the loop measures a rescan (the `loop` TOML section's `measure_cell_mm` and
 /// `tolerance_mm`).

@@ -15,7 +15,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use crate::error::{Error, Result};
-use crate::identify::sampling::median;
+use crate::numeric::median_in_place as median;
 
 /// One per-segment sample: chip section (mm^2), axial position (mm), under-cut (mm), points.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
