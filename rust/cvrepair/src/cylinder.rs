@@ -29,8 +29,12 @@
 //! profiles; each point touches 11 columns (omega, tau_k, cylinder), so per-station 11x11 blocks
 //! are summed and scattered into the full matrix. Robust weights (Huber/Tukey) are recomputed
 //! from the median absolute residual of a subsample each outer iteration. The covariance of the
-//! free parameters is `sigma_hat^2 (J^T W J)^-1` with `sigma_hat^2` the weighted residual
-//! variance over the degrees of freedom; derived figures get their standard deviations by
+//! free parameters is the M-estimator's sandwich `H^-1 B H^-1`: `H = sum psi'(r) j j^T + s^2 P`
+//! (the robust cost's curvature, priors `P` scaled by the robust scale `s` as in the solver) and
+//! `B = sum_profiles (sum_i psi(r_i) j_i)(...)^T + s^4 P`, the score's variance measured from the
+//! residuals with one cluster per profile; it holds for noise whose size varies over a profile
+//! and for errors shared by a profile's points, where `sigma_hat^2 (J^T W J)^-1` does not. Derived
+//! figures get their standard deviations by
 //! propagating it (done by the caller).
 //!
 //! Derivatives (with `n` the unit radial direction of `q - c_0` perpendicular to `u`,
@@ -397,6 +401,81 @@ fn accumulate(
     (jtj, jtr, acc.cost)
 }
 
+/// Derivative of the robust influence function `psi(r) = w(r) r` at `r` for the scale `sigma`:
+/// the curvature of the robust cost that the sandwich covariance's "bread" needs (Huber: 1 inside
+/// `k sigma`, 0 outside; Tukey: `(1 - u^2)(1 - 5 u^2)` for `u = r / c` inside `c`).
+#[inline]
+fn psi_prime(robust: Robust, r: f64, sigma: f64) -> f64 {
+    match robust {
+        Robust::None => 1.0,
+        Robust::Huber => {
+            if r.abs() <= 1.345 * sigma { 1.0 } else { 0.0 }
+        }
+        Robust::Tukey => {
+            let c = 4.685 * sigma;
+            if r.abs() >= c {
+                0.0
+            } else {
+                let u2 = (r / c).powi(2);
+                (1.0 - u2) * (1.0 - 5.0 * u2)
+            }
+        }
+    }
+}
+
+/// The two halves of the M-estimator's sandwich covariance at the solution (full parameter
+/// space, priors excluded): the "bread" `H = sum psi'(r_i) j_i j_i^T` (the Gauss-Newton curvature
+/// of the robust cost) and the "meat" `B = sum_profiles g_p g_p^T`, `g_p = sum_{i in p} psi(r_i)
+/// j_i`, the score's variance estimated from the residuals themselves, one cluster per profile.
+fn sandwich_parts(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64], robust: Robust, scale: f64) -> (DMatrix<f64>, DMatrix<f64>) {
+    let k = model.t_stage_laser.len();
+    let st = prep(model, pivots);
+    let p = profiles.p;
+    type Blocks = Vec<(SMatrix<f64, LOCAL, LOCAL>, SMatrix<f64, LOCAL, LOCAL>)>;
+    let zero = || -> Blocks { vec![(SMatrix::zeros(), SMatrix::zeros()); k] };
+    let blocks = (0..profiles.m)
+        .into_par_iter()
+        .fold(zero, |mut acc, i| {
+            let s = &st[profiles.station[i]];
+            let (stt, ct) = profiles.theta[i].sin_cos();
+            let block = &mut acc[profiles.station[i]];
+            let mut g = SVector::<f64, LOCAL>::zeros();
+            for j in i * p..(i + 1) * p {
+                let (x, z) = (profiles.x[j], profiles.z[j]);
+                if !(x.is_finite() && z.is_finite()) {
+                    continue;
+                }
+                let (r, jac) = point_residual(s, ct, stt, x, z, &model.centre, model.radius);
+                let dpsi = psi_prime(robust, r, scale);
+                if dpsi != 0.0 {
+                    block.0 += (jac * jac.transpose()) * dpsi;
+                }
+                g += jac * (robust.weight(r, scale) * r);
+            }
+            block.1 += g * g.transpose();
+            acc
+        })
+        .reduce(zero, |mut a, b| {
+            for (x, y) in a.iter_mut().zip(b) {
+                x.0 += y.0;
+                x.1 += y.1;
+            }
+            a
+        });
+    let n = 3 + 3 * k + 5;
+    let (mut h, mut b) = (DMatrix::<f64>::zeros(n, n), DMatrix::<f64>::zeros(n, n));
+    for (s, (bh, bb)) in blocks.iter().enumerate() {
+        let idx: Vec<usize> = (0..3).chain(3 + 3 * s..6 + 3 * s).chain(3 + 3 * k..n).collect();
+        for (a, &ia) in idx.iter().enumerate() {
+            for (c, &ic) in idx.iter().enumerate() {
+                h[(ia, ic)] += bh[(a, c)];
+                b[(ia, ic)] += bb[(a, c)];
+            }
+        }
+    }
+    (h, b)
+}
+
 /// All residuals (NaN for invalid points), in grid order.
 fn residuals(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]) -> Vec<f64> {
     let st = prep(model, pivots);
@@ -597,7 +676,7 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
     let (mut jtj, mut jtr_final, _) = accumulate(profiles, &model, &pivots, opts.robust, scale);
     add_prior(&mut jtj, &mut jtr_final, &deviation, scale);
     let a = DMatrix::from_fn(nf, nf, |r, c| jtj[(idx[r], idx[c])]);
-    let (mut wss, mut sw, mut ss_in, mut n_in) = (0.0, 0.0, 0.0, 0usize);
+    let (mut wss, mut ss_in, mut n_in) = (0.0, 0.0, 0usize);
     let limit = 3.0 * scale;
     let mut profile_rms = vec![0.0; profiles.m];
     for i in 0..profiles.m {
@@ -608,7 +687,6 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
             }
             let w = opts.robust.weight(r, scale);
             wss += w * r * r;
-            sw += w;
             if r.abs() <= limit {
                 ss_in += r * r;
                 n_in += 1;
@@ -618,14 +696,31 @@ pub fn fit_joint(profiles: &Profiles<'_>, init: &CylinderModel, freedom: &Freedo
         }
         profile_rms[i] = if c > 0 { (s / c as f64).sqrt() } else { 0.0 };
     }
-    let s2 = wss / (sw - nf as f64).max(1.0);
-    let inv = a.clone().try_inverse().ok_or_else(|| {
+    // The M-estimator's sandwich covariance H^-1 B H^-1 (Huber 1981, ch. 7): H the robust cost's
+    // curvature (psi' weights plus the priors), B the score's variance from the residuals, one
+    // cluster per profile (plus the priors' own variance, s^4 P, for a prior centred on a truth
+    // drawn from it). `sigma_hat^2 (J^T W J)^-1` with `sigma_hat^2 = sum w r^2 / (sum w - n)` is
+    // not this covariance: for Huber weights on Gaussian noise it is 8.7 % too small in std (the
+    // 95 % efficiency and the weighted variance's shortfall), it does not see noise whose size
+    // varies over the profile (depth noise along z_L is cos(phi) times smaller normal to a
+    // surface seen at phi), nor errors shared by a profile's points; with spikes it was too large.
+    let (h, mut b) = sandwich_parts(profiles, &model, &pivots, opts.robust, scale);
+    // Residuals at the solution are smaller than the errors by the fitted parameters' leverage:
+    // with G balanced clusters and n free parameters E[B_hat] = (1 - n/G) B, hence G / (G - n)
+    // (the cluster-robust CR1 correction).
+    let clusters = (0..profiles.m).filter(|&i| res[i * profiles.p..(i + 1) * profiles.p].iter().any(|r| r.is_finite())).count() as f64;
+    b *= clusters / (clusters - nf as f64).max(1.0);
+    let s2p = scale * scale;
+    let hh = DMatrix::from_fn(nf, nf, |r, c| h[(idx[r], idx[c])] + if r == c { s2p * prior[idx[r]] } else { 0.0 });
+    let bb = DMatrix::from_fn(nf, nf, |r, c| b[(idx[r], idx[c])] + if r == c { s2p * s2p * prior[idx[r]] } else { 0.0 });
+    let hinv = hh.try_inverse().filter(|_| a.clone().try_inverse().is_some()).ok_or_else(|| {
         Error::Calibration("joint cylinder fit: the data cannot observe every free parameter (singular normal matrix)".into())
     })?;
+    let c = &hinv * bb * &hinv;
     let mut cov = DMatrix::<f64>::zeros(n_full, n_full);
     for (r, &i) in idx.iter().enumerate() {
-        for (c, &j) in idx.iter().enumerate() {
-            cov[(i, j)] = s2 * inv[(r, c)];
+        for (cc, &j) in idx.iter().enumerate() {
+            cov[(i, j)] = 0.5 * (c[(r, cc)] + c[(cc, r)]);
         }
     }
     let rms = if n_in > 0 { (ss_in / n_in as f64).sqrt() } else { f64::INFINITY };
@@ -711,6 +806,17 @@ mod tests {
 
     /// Ray-cast a cylinder (true model) with laser rays along -z_L from x_L in [-span, span].
     fn scan(truth: &CylinderModel, m_per: usize, p: usize, sigma: f64, rng: &mut Rng) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<usize>) {
+        scan_with(truth, m_per, p, rng, &mut |r: &mut Rng, _| (sigma * r.normal(), sigma * r.normal()))
+    }
+
+    /// `scan` with the noise (dx_L, dz_L) of each point drawn by `noise` (given the profile's index).
+    fn scan_with(
+        truth: &CylinderModel,
+        m_per: usize,
+        p: usize,
+        rng: &mut Rng,
+        noise: &mut dyn FnMut(&mut Rng, usize) -> (f64, f64),
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<usize>) {
         let k = truth.t_stage_laser.len();
         let (mut xs, mut zs, mut th, mut stn) = (vec![], vec![], vec![], vec![]);
         let ut = Vector3::new(1.0, truth.centre[2], truth.centre[3]).normalize();
@@ -738,8 +844,9 @@ mod tests {
                         continue;
                     }
                     let t = (-qb - disc.sqrt()) / (2.0 * qa);
-                    xs.push(x + sigma * rng.normal());
-                    zs.push(-t + sigma * rng.normal());
+                    let (dx, dz) = noise(rng, s * m_per + i);
+                    xs.push(x + dx);
+                    zs.push(-t + dz);
                 }
                 th.truncate(th.len() - p);
                 th.push(theta);
@@ -806,6 +913,81 @@ mod tests {
         assert!((te - tt).abs() < 3.0 * tilt_sd, "tilt {} vs {} (sd {})", te.to_degrees(), tt.to_degrees(), tilt_sd.to_degrees());
         assert!((fit.rms - 0.03).abs() < 0.003, "rms {}", fit.rms);
         assert!(sd("w_y") > 0.0 && sd("w_y") < 1e-3);
+    }
+
+    /// The reported std must describe the real error: over 30 seeds of a small three-station
+    /// scan whose depth noise is along z_L only (its size normal to the surface falls as cos phi
+    /// toward the silhouette), 0.05 mm per point plus 0.01 mm shared by every point of a profile
+    /// (a profile-wide depth jitter), the RMS of (estimate - truth) / std of the cylinder's c_y,
+    /// c_z, w_y, w_z and radius lies within 0.8-1.25. The former `sigma_hat^2 (J^T W J)^-1`,
+    /// which treats every point as independent with one noise level, fails here (computed at the
+    /// same solutions below).
+    #[test]
+    fn reported_std_matches_the_error_over_seeds() {
+        let stations = [40.0, 90.0, 140.0];
+        let truth = CylinderModel {
+            t_stage_laser: stations.iter().enumerate().map(|(i, &s)| {
+                let mut t = nominal_cross(s);
+                t[(1, 3)] += 0.02 * i as f64;
+                t
+            }).collect(),
+            centre: [0.35, -0.45, 0.004, -0.003],
+            radius: 25.0,
+        };
+        let freedom = Freedom {
+            rotation: [false; 3],
+            translation: vec![[false, true, true]; 3],
+            centre: [true; 4],
+            radius: true,
+            prior_std: vec![],
+        };
+        let names = ["c_y", "c_z", "w_y", "w_z", "radius"];
+        let true_vals = [0.35, -0.45, 0.004, -0.003, 25.0];
+        let (mut sum_z2, mut old_z2, mut n) = (0.0, 0.0, 0usize);
+        let mut per: Vec<f64> = vec![0.0; 5];
+        let seeds = 30;
+        for seed in 0..seeds {
+            let mut rng = Rng::new(1000 + seed);
+            let (mut last, mut shared) = (usize::MAX, 0.0);
+            let mut noise = |r: &mut Rng, profile: usize| {
+                if profile != last {
+                    (last, shared) = (profile, 0.01 * r.normal());
+                }
+                (0.0, shared + 0.05 * r.normal())
+            };
+            let (x, z, theta, station) = scan_with(&truth, 72, 90, &mut rng, &mut noise);
+            let profiles = Profiles { x: &x, z: &z, m: theta.len(), p: 90, theta: &theta, station: &station };
+            let init = CylinderModel { t_stage_laser: stations.iter().map(|&s| nominal_cross(s)).collect(), centre: [0.0; 4], radius: 25.2 };
+            let fit = fit_joint(&profiles, &init, &freedom, &JointOptions::default()).unwrap();
+            let est = [fit.model.centre[0], fit.model.centre[1], fit.model.centre[2], fit.model.centre[3], fit.model.radius];
+            // The former propagation, sigma_hat^2 (J^T W J)^-1, at the same solution: the test
+            // must fail with it.
+            let (jtj, _, _) = accumulate(&profiles, &fit.model, &fit.pivots, Robust::Huber, fit.sigma);
+            let (mut wss, mut sw) = (0.0, 0.0);
+            for r in residuals(&profiles, &fit.model, &fit.pivots).into_iter().filter(|r| r.is_finite()) {
+                let w = Robust::Huber.weight(r, fit.sigma);
+                wss += w * r * r;
+                sw += w;
+            }
+            let idx: Vec<usize> = (0..fit.free.len()).filter(|&i| fit.free[i]).collect();
+            let old = DMatrix::from_fn(idx.len(), idx.len(), |r, c| jtj[(idx[r], idx[c])]).try_inverse().unwrap()
+                * (wss / (sw - idx.len() as f64));
+            for (q, name) in names.iter().enumerate() {
+                let i = fit.names.iter().position(|nm| nm == name).unwrap();
+                let z = (est[q] - true_vals[q]) / fit.covariance[(i, i)].sqrt();
+                sum_z2 += z * z;
+                per[q] += z * z;
+                let io = idx.iter().position(|&j| j == i).unwrap();
+                old_z2 += ((est[q] - true_vals[q]) / old[(io, io)].sqrt()).powi(2);
+                n += 1;
+            }
+        }
+        let rms = (sum_z2 / n as f64).sqrt();
+        let per: Vec<f64> = per.iter().map(|v| (v / seeds as f64).sqrt()).collect();
+        let old_rms = (old_z2 / n as f64).sqrt();
+        eprintln!("RMS of error / std over {seeds} seeds: {rms:.3} (per parameter {per:.2?}); former propagation {old_rms:.3}");
+        assert!((0.8..=1.25).contains(&rms), "RMS of error / std over {seeds} seeds: {rms:.3} (per parameter {per:.2?})");
+        assert!(!(0.8..=1.25).contains(&old_rms), "the former propagation passes too: {old_rms:.3}");
     }
 
     #[test]
