@@ -26,7 +26,7 @@
 //! 4. `other_mount`: every other mount's pose against the calibrated cylinder (axial position
 //!    and roll with priors), the cylinder's covariance added through refit sensitivities.
 //! 5. `propagate`: every figure's std is first-order propagation of the joint fit's
-//!    covariance `sigma^2 (J^T W J + P)^-1` by central differences; the radius adds the
+//!    covariance (the robust sandwich `H^-1 B H^-1`, `crate::cylinder`) by central differences; the radius adds the
 //!    second-order term of the tilt, `R s^2 sqrt(2)`.
 //! 6. [`compensation`]: systematic radial deviation (RMS of per-profile medians) of each scan in
 //!    the part frame with the nominal and the calibrated chain.
