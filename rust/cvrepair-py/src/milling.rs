@@ -270,7 +270,7 @@ impl PyStock {
     /// A copy of this stock whose cuts and engagements visit every ray of each move's bounding
     /// box: the slow reference the default (pruned) search is tested against; same results.
     fn exhaustive_reference(&self) -> Self {
-        PyHeightField { inner: self.inner.clone().with_exhaustive_search(true) }
+        PyStock { inner: self.inner.clone().with_exhaustive_search(true) }
     }
 
     /// The outer surface as a closed, outward-oriented mesh (part frame, mm): every

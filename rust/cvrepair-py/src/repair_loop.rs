@@ -1,15 +1,14 @@
 //! Bindings of the repair loop's estimators (`cvrepair::repair_loop`): the measured field of a
 //! rescan and the under-cut fit. Part frame P, mm; grids as `(phi0, dphi, n_phi, x0, dx, n_x)`.
 
-use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use cvrepair::grid::CylGrid;
 use cvrepair::repair_loop::{self as core_loop, MeasureParams, UndercutFitParams, UndercutSample};
 
-use crate::convert::points_slice;
+use crate::convert::{array2, points_owned};
 use crate::errors::{run_detached, InputError};
 
 type GridTuple = (f64, f64, usize, f64, f64, usize);
@@ -45,14 +44,12 @@ fn loop_measure_field<'py>(
             g.n_x
         )));
     }
-    let pts: Vec<[f64; 3]> = points_slice(&points, "loop_measure_field points")?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let pts = points_owned(&points, "loop_measure_field points")?;
     let dev: Vec<f64> = deviation_mm.as_array().iter().cloned().collect();
     let reg: Vec<bool> = region.as_array().iter().cloned().collect();
     let params = MeasureParams { cell_mm, tolerance_mm, smooth_cells };
     let f = run_detached(py, "loop_measure_field", move || core_loop::measure_field(&g, &pts, &dev, &reg, &params))?;
-    let field = |v: Vec<f64>| {
-        Array2::from_shape_vec((g.n_phi, g.n_x), v).map(|a| a.into_pyarray(py)).map_err(|e| InputError::new_err(format!("internal shape error: {e}")))
-    };
+    let field = |v: Vec<f64>| array2(py, v, (g.n_phi, g.n_x));
     let d = PyDict::new(py);
     d.set_item("excess_mm", field(f.excess_mm)?)?;
     d.set_item("smoothed_mm", field(f.smoothed_mm)?)?;
@@ -118,7 +115,7 @@ fn binned_cell_stats<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let g = grid_of(grid);
     g.validate().map_err(crate::errors::to_py)?;
-    let pts: Vec<[f64; 3]> = points_slice(&points, "binned_cell_stats points")?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let pts = points_owned(&points, "binned_cell_stats points")?;
     let vals: Vec<f64> = values.as_array().iter().cloned().collect();
     if vals.len() != pts.len() {
         return Err(InputError::new_err(format!("binned_cell_stats: {} points but {} values", pts.len(), vals.len())));
@@ -126,17 +123,12 @@ fn binned_cell_stats<'py>(
     let (med, trimmed) = run_detached(py, "binned_cell_stats", move || {
         Ok((core_loop::binned_median(&g, &pts, &vals), core_loop::binned_trimmed_mean(&g, &pts, &vals, k_sigma)))
     })?;
-    let shape = |v: Vec<f64>| {
-        Array2::from_shape_vec((g.n_phi, g.n_x), v).map(|a| a.into_pyarray(py)).map_err(|e| InputError::new_err(format!("internal shape error: {e}")))
-    };
+    let shape = |v: Vec<f64>| array2(py, v, (g.n_phi, g.n_x));
     let d = PyDict::new(py);
     d.set_item("median", shape(med)?)?;
     d.set_item("mean", shape(trimmed.mean)?)?;
     let count: Vec<i64> = trimmed.count.iter().map(|&n| n as i64).collect();
-    d.set_item(
-        "count",
-        Array2::from_shape_vec((g.n_phi, g.n_x), count).map(|a| a.into_pyarray(py)).map_err(|e| InputError::new_err(format!("internal shape error: {e}")))?,
-    )?;
+    d.set_item("count", array2(py, count, (g.n_phi, g.n_x))?)?;
     d.set_item("scatter", trimmed.scatter)?;
     Ok(d)
 }
