@@ -77,3 +77,26 @@ def test_native_plan_writes_the_previous_tcp_csv_and_toolpath_json(native, refer
     _same_json(doc, reference["toolpath"])
     _same_json(native.checks, reference["checks"])
     assert native.cycle_time_s == pytest.approx(reference["cycle_time_s"], rel=1e-9)
+
+
+def test_a_prepared_cad_plans_the_same_path_without_a_second_bvh(native, simulated, monkeypatch) -> None:
+    """identify's PreparedCad given to plan: its native mesh is reused (built once for every
+    stage), and the path is the one planned from the mesh itself."""
+    from cvrepair_rs import plan as plan_mod
+    from cvrepair_rs.identify import PreparedCad
+
+    monkeypatch.setattr(plan_mod, "native_mesh", lambda *a, **k: pytest.fail("plan built another native mesh"))
+    inp = np.load(DATA / "plan_clay_lump_inputs.npz")
+    cad = PreparedCad.from_mesh(simulated("clay_lump") / "pipe.stl")
+    _ = cad.mesh
+    assert cad.native_builds == 1
+    defects = {"frame": "part", "defects": [{"kind": "excess", "bbox_min_mm": inp["bbox_min_mm"].tolist(),
+                                             "bbox_max_mm": inp["bbox_max_mm"].tolist()}],
+               "registration": {"T_stage_part0": inp["T_stage_part0"].tolist()}}
+    tp = plan(defects, {"T_robot_table": inp["T_robot_table"].tolist()}, cad, defect_points=inp["defect_points_P"],
+              calibration={"T_table_stage": inp["T_table_stage"].tolist()})
+    assert cad.native_builds == 1, "plan rebuilt the prepared CAD's BVH"
+    a, b = tp.gcode().splitlines(), native.gcode().splitlines()
+    assert len(a) == len(b)
+    for k, (x, y) in enumerate(zip(a, b)):
+        _same_numbers(x, y, f"G-code line {k + 1}")

@@ -159,3 +159,51 @@ def test_the_rust_example_refuses_bad_input_as_the_cli_does(clay_lump, tmp_path)
     r = run(folder / "clay_lump.h5", "--calibration", calib, "--params", tmp_path / "p.toml", "--out", tmp_path / "o")
     assert r.returncode == 2 and "p.toml" in r.stderr and "as JSON" in r.stderr, r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def _big_endian_copy(src: Path, dst: Path) -> None:
+    """``src`` rewritten with every multi-byte numeric dataset stored big-endian (as a tool on a
+    big-endian host, or one that asks for it, writes them); groups, attributes and values kept."""
+    import h5py
+
+    with h5py.File(src, "r") as fin, h5py.File(dst, "w") as fout:
+        fout.attrs.update(dict(fin.attrs))
+
+        def copy(name, obj):
+            if isinstance(obj, h5py.Group):
+                g = fout.require_group(name)
+                g.attrs.update(dict(obj.attrs))
+                return
+            data = obj[()]
+            dt = obj.dtype
+            if dt.kind in "iuf" and dt.itemsize > 1:
+                dt = dt.newbyteorder(">")
+            ds = fout.create_dataset(name, data=np.asarray(data, dtype=dt), dtype=dt)
+            ds.attrs.update(dict(obj.attrs))
+
+        fin.visititems(copy)
+
+
+def test_a_big_endian_archive_reads_the_same_in_python_and_rust(clay_lump, tmp_path):
+    """The contract names each dataset's type (float32 profiles, float64 poses...), not its byte
+    order; HDF5 records the order, so both readers take either and convert."""
+    import h5py
+
+    folder, scan, calib, work = clay_lump
+    src, cad = folder / "clay_lump.h5", folder / "pipe.stl"
+    big = tmp_path / "clay_lump_be.h5"
+    _big_endian_copy(src, big)
+    with h5py.File(big, "r") as f:
+        assert f["profiles/z"].dtype.byteorder == ">" and f["scanner/T_table_laser"].dtype.byteorder == ">"
+    a, b = archive.read_scan(src), archive.read_scan(big)
+    for name in ("x", "z", "theta", "t", "station"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert getattr(b, name).dtype.isnative, name
+    outs = {}
+    for tag, path in (("le", src), ("be", big)):
+        run = subprocess.run([str(example_binary()), str(path), "--calibration", str(calib), "--cad", str(cad),
+                              "--out", str(tmp_path / tag)], capture_output=True, text=True, timeout=600)
+        assert run.returncode == 0, run.stderr
+        outs[tag] = json.loads((tmp_path / tag / "defects.json").read_text())
+    outs["be"]["source"]["archive"] = outs["le"]["source"]["archive"] = None  # the file names differ by design
+    assert compare(outs["le"], outs["be"]) == []

@@ -159,11 +159,13 @@ def _dataset(f: h5py.File, name: str, shape: tuple[int | None, ...], dtype: np.d
     ds = f[name]
     if not isinstance(ds, h5py.Dataset):
         fail(f"/{name} is a group, expected a {dtype} dataset")
-    if ds.dtype != dtype:
+    # Either byte order: the contract names the type, not the order, and HDF5 records it; the
+    # data are converted to native order on read (as the Rust core's reader does).
+    if ds.dtype.kind != dtype.kind or ds.dtype.itemsize != dtype.itemsize:
         fail(f"dataset /{name} has dtype {ds.dtype}, expected {dtype}")
     if len(ds.shape) != len(shape) or any(e is not None and e != a for e, a in zip(shape, ds.shape)):
         fail(f"dataset /{name} has shape {ds.shape}, expected {_shape_text(shape)}")
-    return np.ascontiguousarray(ds[()]) if read else None
+    return np.ascontiguousarray(ds[()], dtype=dtype) if read else None
 
 
 def _shape_text(shape: tuple[int | None, ...]) -> str:

@@ -130,7 +130,12 @@ def height_field_from_points(
     pts = np.ascontiguousarray(points_P, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise InputError(f"defect points: expected a non-empty (N, 3) array in mm, got shape {pts.shape}")
-    mesh = cad_mesh if isinstance(cad_mesh, _native.Mesh) else native_mesh(cad_mesh)
+    if isinstance(cad_mesh, _native.Mesh):
+        mesh = cad_mesh
+    elif isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
+        mesh = cad_mesh.mesh  # an identify.PreparedCad: its BVH is built once for every stage
+    else:
+        mesh = native_mesh(cad_mesh)
     grid, nominal, excess = _native.plan_height_field_from_points(
         pts, mesh, [float(v) for v in bbox_min_mm], [float(v) for v in bbox_max_mm], p.model_dump_json())
     return HeightField(CylGrid.from_native(grid), nominal, excess)
@@ -305,7 +310,12 @@ def plan_height_field(
     p = params or PlanParams()
     frames = _frames(T_robot_table, T_table_stage, T_stage_part0)
     cad_x = cad_x_range_mm if cad_x_range_mm is not None else _cad_x_range(cad_mesh)
-    mesh = cad_mesh if isinstance(cad_mesh, _native.Mesh) else native_mesh(cad_mesh)
+    if isinstance(cad_mesh, _native.Mesh):
+        mesh = cad_mesh
+    elif isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
+        mesh = cad_mesh.mesh  # an identify.PreparedCad: its BVH is built once for every stage
+    else:
+        mesh = native_mesh(cad_mesh)
     obs = [_normalise_obstacle(o) for o in obstacles]
     core = _native_call(_native.plan_height_field, hf.grid.as_native(),
                         np.ascontiguousarray(hf.nominal_radius_mm, dtype=np.float64),
@@ -399,7 +409,9 @@ def plan(
     ``defect_points`` (N, 3) part-frame points of the defects; when None they are read beside
     ``defects_path`` (:func:`load_defect_points`: identify's ``defect_NN.ply``).
     All excess defects (or only ``defect_index``) are merged into one height field.
-    ``cad_name`` (the CAD's file) names it in errors.
+    ``cad_name`` (the CAD's file) names it in errors. ``cad_mesh`` is a mesh path, a trimesh, a
+    native ``Mesh`` or an :class:`~cvrepair_rs.identify.PreparedCad` (whose native mesh is then
+    reused, not rebuilt).
 
     Raises :class:`NothingToCut` (a :class:`PlanningError` with ``reason``) when there is no
     excess defect or no excess above the coverage tolerance; InputError for a CAD whose size does
@@ -433,7 +445,12 @@ def plan(
     if not np.all(np.isfinite(pts)):
         raise InputError("defect points: non-finite coordinates")
     cad_x = _cad_x_range(cad_mesh)
-    mesh = cad_mesh if isinstance(cad_mesh, _native.Mesh) else native_mesh(cad_mesh)
+    if isinstance(cad_mesh, _native.Mesh):
+        mesh = cad_mesh
+    elif isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
+        mesh = cad_mesh.mesh  # an identify.PreparedCad: its BVH is built once for every stage
+    else:
+        mesh = native_mesh(cad_mesh)
     obs = [_normalise_obstacle(o) for o in obstacles]
     core = _native_call(_native.plan_points, pts, [float(v) for v in lo], [float(v) for v in hi], mesh,
                         cad_name or "the CAD mesh", frames.T_robot_table, frames.T_table_stage, frames.T_stage_part0,

@@ -8,20 +8,8 @@ use cvrepair::frames::rx;
 use cvrepair::handeye::{self, HandEyeError, HandEyeParams, HoleCentre, HoleView, MarkerTable, PoseErrors};
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 
-/// xorshift64* with Box-Muller normals: a fixed stream so the tests see the same noise every run.
-struct Noise(u64);
-impl Noise {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-}
+mod common;
+use common::Noise;
 
 fn rigid(rpy: (f64, f64, f64), t: [f64; 3]) -> Matrix4<f64> {
     let r = Rotation3::from_euler_angles(rpy.0, rpy.1, rpy.2);

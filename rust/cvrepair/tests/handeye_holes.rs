@@ -18,20 +18,8 @@ const S_RANGE: (f64, f64) = (-20.0, 20.0);
 /// (axial mm, azimuth rad) of the holes; the last one is cut by the scan's end.
 const HOLES: [(f64, f64); 5] = [(-8.0, -0.25), (6.0, -0.1), (-3.0, 0.15), (10.0, 0.3), (19.5, 0.0)];
 
-/// xorshift64* with Box-Muller normals: the same noise every run.
-struct Noise(u64);
-impl Noise {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-}
+mod common;
+use common::Noise;
 
 struct Scan {
     points: Vec<[f64; 3]>,
