@@ -179,8 +179,8 @@ def _pyplot_reference(monkeypatch):
         fig.savefig(path, format="png")
         plt.close(fig)
 
-    monkeypatch.setattr(ident, "_figure", figure)
-    monkeypatch.setattr(ident, "_save_png", save)
+    monkeypatch.setattr(ident, "agg_figure", figure)
+    monkeypatch.setattr(ident, "save_png", save)
     return figures
 
 

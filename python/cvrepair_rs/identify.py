@@ -63,6 +63,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cvrepair_rs import _native, frames
 from cvrepair_rs.cad import check_prepared
 from cvrepair_rs.errors import InputError
+from cvrepair_rs.figures import agg_figure, save_png
 from cvrepair_rs.grid import CylGrid
 from cvrepair_rs.register import ICPParams
 
@@ -384,7 +385,7 @@ def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
     zero, a colour bar in mm, each defect outlined and numbered."""
     g = insp.deviation_map
     lim = insp.colour_limit_mm()
-    fig = _figure(figsize=(10, 5.5), dpi=110)
+    fig = agg_figure(figsize=(10, 5.5), dpi=110)
     ax = fig.subplots()
     shown = np.where(g.covered if g.covered is not None else g.count > 0, g.smoothed_mm, np.nan)
     extent = (g.x_mm[0] - g.grid.dx / 2, g.x_mm[-1] + g.grid.dx / 2, 0.0, 360.0)
@@ -410,7 +411,7 @@ def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
     ax.set_title(f"deviation map: {len(insp.defects)} defect(s); noise {t['noise_sigma_mm']:.3f} mm, "
                  f"threshold {t['seed_threshold_mm']:.3f} mm (map), min area {t['min_area_mm2']} mm$^2$", fontsize=9)
     fig.tight_layout()
-    _save_png(fig, path)
+    save_png(fig, path)
 
 
 def _block_mean(a: np.ndarray, f0: int, f1: int) -> np.ndarray:
@@ -436,7 +437,7 @@ def plot_deviation_3d(insp: Inspection, path: str | os.PathLike[str], max_points
     step = max(1, pts.shape[0] // max_points)
     p, d = pts[::step], dev[::step]
     lim = insp.colour_limit_mm()
-    fig = _figure(figsize=(9, 6), dpi=110)
+    fig = agg_figure(figsize=(9, 6), dpi=110)
     ax = fig.add_subplot(projection="3d")
     # coolwarm's neutral centre is grey, so the nominal surface stays visible against the panes
     sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=d, cmap="coolwarm", vmin=-lim, vmax=lim, s=1.2, linewidths=0)
@@ -464,24 +465,7 @@ def plot_deviation_3d(insp: Inspection, path: str | os.PathLike[str], max_points
     cb = fig.colorbar(sc, ax=ax, shrink=0.7)
     cb.set_label("signed deviation, mm")
     ax.set_title("registered scan vs CAD (part frame)", fontsize=10)
-    _save_png(fig, path)
-
-
-def _figure(**kwargs: Any) -> Any:
-    """A matplotlib ``Figure`` drawn by Agg, without pyplot: no global figure registry to close,
-    no GUI backend selected, and pyplot's import is not paid for."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(**kwargs)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save_png(fig: Any, path: str | os.PathLike[str]) -> None:
-    """Write ``fig`` as PNG with zlib level 1: the same pixels as the default level 6, encoded
-    faster (measured: the deviation map's file 163 -> 223 kB, the 3-D view's 192 -> 188 kB)."""
-    fig.savefig(path, format="png", pil_kwargs={"compress_level": 1})
+    save_png(fig, path)
 
 
 # --------------------------------------------------------------------------------------------
