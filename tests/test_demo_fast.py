@@ -82,7 +82,12 @@ def test_pruned_ray_search_mills_what_the_exhaustive_search_mills(kind, depth, t
     """The stock's default ray search (rows from the tool's oriented box, rays whose surface
     point is clearly outside the tool skipped) against visiting every ray of each move's
     bounding box (``exhaustive_reference``), through the robot's whole chip-and-deflection loop
-    with tools tilted up to 25 degrees: the same stock to the bit, the same records to 1e-9."""
+    with tools tilted up to 25 degrees: the same stock to 1e-12 mm, the same records to 1e-9.
+
+    Not to the bit: where consecutive pieces of one tilted move meet, their ray intervals end at
+    the same depth up to rounding, and a row the oriented box leaves out drops the redundant one
+    (measured: 311 of 274 512 rays 1.8e-14 mm apart at 25 degrees, none at 10). A ray the pruning
+    wrongly skipped would keep its uncut radius, off by the depth of cut (0.3-1.2 mm here)."""
     identity = mill_mod.MachineTruth(np.eye(4), np.eye(4), np.eye(4))
     cutter = _native.Cutter(kind, 4.0, 20.0)
     runs = {}
@@ -94,7 +99,7 @@ def test_pruned_ray_search_mills_what_the_exhaustive_search_mills(kind, depth, t
         runs[exhaustive] = (stock.radii, res)
     (r_ref, ref), (r_fast, fast) = runs[True], runs[False]
     assert ref.removed_mm3 > 50.0
-    assert np.array_equal(r_ref, r_fast)
+    np.testing.assert_allclose(r_fast, r_ref, rtol=0, atol=1e-12)
     for a, b in zip(ref.passes, fast.passes, strict=True):
         assert a.removed_mm3 == pytest.approx(b.removed_mm3, rel=1e-12)
         for name in ("depth_mm", "width_mm", "force_n", "deflection_axial_mm", "deflection_lateral_mm"):
