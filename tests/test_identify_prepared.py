@@ -137,3 +137,18 @@ def test_bad_cad_arrays_are_refused_with_the_field_named():
         PreparedCad(np.zeros((3, 2)), np.array([[0, 1, 2]]))
     with pytest.raises(InputError, match="cad_mesh"):
         PreparedCad.from_mesh(42)
+
+
+def test_sharp_edges_of_a_fresh_prepared_cad_do_not_wait_on_its_own_lock(lump):
+    """The edges need the native mesh; asked for first (the mesh not built yet), they must build
+    it, not wait for ever on the lock the mesh's build takes (a deadlock a test run once hit)."""
+    import threading
+
+    stl, _, _ = lump
+    cad = PreparedCad.from_mesh(stl)
+    done: list = []
+    worker = threading.Thread(target=lambda: done.append(cad.sharp_edge_segments(30.0)), daemon=True)
+    worker.start()
+    worker.join(timeout=60)
+    assert done, "sharp_edge_segments() on a fresh PreparedCad did not return within 60 s"
+    assert cad.native_builds == 1 and len(done[0]) > 0

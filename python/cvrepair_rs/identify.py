@@ -621,12 +621,14 @@ class PreparedCad:
         key = float(angle_deg)
         seg = self._segments.get(key)
         if seg is None:
+            # The mesh first: its property takes the same (non-reentrant) lock when it builds.
+            mesh = self.mesh
             with self._lock:
                 seg = self._segments.get(key)
                 if seg is None:
                     # the core's (cvrepair::identify::edges): the same edges as the trimesh
                     # reference without importing trimesh (~75 MB resident in the CLI)
-                    seg = np.asarray(_native.sharp_edge_segments(self.mesh, key), dtype=np.float64).reshape(-1, 2, 3)
+                    seg = np.asarray(_native.sharp_edge_segments(mesh, key), dtype=np.float64).reshape(-1, 2, 3)
                     seg.flags.writeable = False
                     self._segments[key] = seg
         return seg
