@@ -1,4 +1,4 @@
-"""Figures of a calibration, after the paper's Fig. 9 (matplotlib, Agg without pyplot, PNG).
+"""Figures of a calibration, after the paper's Fig. 9 (matplotlib, Agg backend, PNG).
 
 * ``calibration_profiles.png``: scanned profiles (laser frame x_L, z_L, mm) of each
   cross-section station with their fitted circles;
@@ -18,13 +18,22 @@ from typing import Any
 import numpy as np
 
 from cvrepair_rs.archive import Scan
-from cvrepair_rs.figures import agg_figure, save_png
 from cvrepair_rs.io import atomic_path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def _save(fig, path: Path) -> Path:
     with atomic_path(path) as tmp:
-        save_png(fig, tmp, dpi=110)
+        fig.savefig(tmp, dpi=110, format="png")
+    _plt().close(fig)
     return path
 
 
@@ -47,6 +56,7 @@ def write_figures(scans: list[Scan], calib: dict[str, Any], out_dir: str | os.Pa
     ``out_dir``; returns the paths written."""
     from cvrepair_rs.calibrate import _profile_subset, radial_deviation
 
+    plt = _plt()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -54,8 +64,7 @@ def write_figures(scans: list[Scan], calib: dict[str, Any], out_dir: str | os.Pa
     stations = calib["stations"]
     K = len(stations)
     # (b) profiles with fitted circles
-    fig = agg_figure(figsize=(4.2 * K, 4), layout="constrained")
-    axes = fig.subplots(1, K, squeeze=False)
+    fig, axes = plt.subplots(1, K, figsize=(4.2 * K, 4), squeeze=False)
     for k, st in enumerate(stations):
         ax = axes[0, k]
         idx = np.asarray(st["profile_index"], dtype=int)
@@ -79,10 +88,10 @@ def write_figures(scans: list[Scan], calib: dict[str, Any], out_dir: str | os.Pa
         ax.set_xlabel("x_L (mm)")
         ax.set_ylabel("z_L (mm)")
         ax.legend(fontsize=7, loc="lower center")
+    fig.tight_layout()
     written.append(_save(fig, out / "calibration_profiles.png"))
     # (b, zoom) the centres of the profiles and the ellipse E_i through them
-    fig = agg_figure(figsize=(4.2 * K, 4), layout="constrained")
-    axes = fig.subplots(1, K, squeeze=False)
+    fig, axes = plt.subplots(1, K, figsize=(4.2 * K, 4), squeeze=False)
     paper = calib["methods"]["paper"]["per_station"]
     for k, st in enumerate(stations):
         ax = axes[0, k]
@@ -100,12 +109,12 @@ def write_figures(scans: list[Scan], calib: dict[str, Any], out_dir: str | os.Pa
         ax.set_xlabel("x_L (mm)")
         ax.set_ylabel("z_L (mm)")
         ax.legend(fontsize=7)
+    fig.tight_layout()
     written.append(_save(fig, out / "calibration_centres.png"))
     # (c) before / after compensation, unrolled, coloured by deviation
     T_ts, T_sp = np.asarray(calib["T_table_stage"]), np.asarray(calib["T_stage_part0"])
     r0 = float(calib["radius_nominal_mm"])
-    fig = agg_figure(figsize=(11, 3.6 * len(scans)), layout="constrained")
-    axes = fig.subplots(len(scans), 2, squeeze=False)
+    fig, axes = plt.subplots(len(scans), 2, figsize=(11, 3.6 * len(scans)), squeeze=False)
     for i, sc in enumerate(scans):
         m = calib["mounts"][sc.mount]
         for j, (label, poses) in enumerate(((f"nominal ({sc.mount})", (sc.T_table_laser_nominal, np.eye(4), sc.T_stage_part0_nominal)),
@@ -123,5 +132,6 @@ def write_figures(scans: list[Scan], calib: dict[str, Any], out_dir: str | os.Pa
             ax.set_xlabel("x_P (mm)")
             ax.set_ylabel("angle about x_P (deg)")
             fig.colorbar(sca, ax=ax, label="radius - nominal (mm)")
+    fig.tight_layout()
     written.append(_save(fig, out / "calibration_compensation.png"))
     return written
