@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from cvrepair_rs import _native
 from cvrepair_rs import repair_loop as rl
@@ -158,3 +159,30 @@ def test_native_undercut_fit_equals_the_numpy_reference() -> None:
             assert abs(getattr(got, name) - getattr(ref, name)) < 1e-10, (name, getattr(got, name), getattr(ref, name))
         assert got.n_samples == ref.n_samples and got.x_span_mm == ref.x_span_mm
     assert abs(rl.fit_undercut(samples).c_mm_per_mm2 - 0.04) < 0.003
+
+
+def test_bad_rescans_and_samples_are_refused_by_name() -> None:
+    from cvrepair_rs import InputError
+
+    grid = CylGrid.covering(X0, X1, RADIUS, 0.5)
+    region = np.zeros(grid.shape, bool)
+    pts = _points(np.random.default_rng(1), 1.0)
+    dev = np.zeros(len(pts))
+    with pytest.raises(InputError, match="deviations"):
+        rl.measure_field(grid, pts, dev[:-1], region, 1.5, 0.1)
+    with pytest.raises(InputError, match="region"):
+        rl.measure_field(grid, pts, dev, region[:, :-1], 1.5, 0.1)
+    with pytest.raises(InputError, match="no points"):
+        rl.measure_field(grid, pts[:0], dev[:0], region, 1.5, 0.1)
+    bad = dev.copy()
+    bad[3] = np.nan
+    with pytest.raises(InputError, match="not finite"):
+        rl.measure_field(grid, pts, bad, region, 1.5, 0.1)
+    with pytest.raises(InputError, match="axial span"):
+        rl.measure_field(grid, pts + [500.0, 0.0, 0.0], dev, region, 1.5, 0.1)
+    with pytest.raises(InputError, match="measure_cell_mm"):
+        rl.measure_field(grid, pts, dev, region, 0.0, 0.1)
+    with pytest.raises(InputError, match="point count"):
+        rl.fit_undercut([(1.0, 2.0, 0.01, 0)])
+    with pytest.raises(InputError, match="not finite"):
+        rl.fit_undercut([(float("nan"), 2.0, 0.01, 5)])

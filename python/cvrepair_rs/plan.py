@@ -130,12 +130,7 @@ def height_field_from_points(
     pts = np.ascontiguousarray(points_P, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise InputError(f"defect points: expected a non-empty (N, 3) array in mm, got shape {pts.shape}")
-    if isinstance(cad_mesh, _native.Mesh):
-        mesh = cad_mesh
-    elif isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
-        mesh = cad_mesh.mesh  # an identify.PreparedCad: its BVH is built once for every stage
-    else:
-        mesh = native_mesh(cad_mesh)
+    mesh = _native_cad(cad_mesh)
     grid, nominal, excess = _native.plan_height_field_from_points(
         pts, mesh, [float(v) for v in bbox_min_mm], [float(v) for v in bbox_max_mm], p.model_dump_json())
     return HeightField(CylGrid.from_native(grid), nominal, excess)
@@ -310,12 +305,7 @@ def plan_height_field(
     p = params or PlanParams()
     frames = _frames(T_robot_table, T_table_stage, T_stage_part0)
     cad_x = cad_x_range_mm if cad_x_range_mm is not None else _cad_x_range(cad_mesh)
-    if isinstance(cad_mesh, _native.Mesh):
-        mesh = cad_mesh
-    elif isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
-        mesh = cad_mesh.mesh  # an identify.PreparedCad: its BVH is built once for every stage
-    else:
-        mesh = native_mesh(cad_mesh)
+    mesh = _native_cad(cad_mesh)
     obs = [_normalise_obstacle(o) for o in obstacles]
     core = _native_call(_native.plan_height_field, hf.grid.as_native(),
                         np.ascontiguousarray(hf.nominal_radius_mm, dtype=np.float64),
@@ -323,6 +313,16 @@ def plan_height_field(
                         frames.T_table_stage, frames.T_stage_part0, p.model_dump_json(), obstacles=obs,
                         check_collisions=check_collisions, cad_x_range_mm=(float(cad_x[0]), float(cad_x[1])))
     return _toolpath(core, frames, p)
+
+
+def _native_cad(cad_mesh: Any) -> Any:
+    """The native mesh (part frame, mm) of ``cad_mesh``: itself, a PreparedCad's (built once for
+    every stage), or one built from a path, trimesh or (vertices, faces)."""
+    if isinstance(cad_mesh, _native.Mesh):
+        return cad_mesh
+    if isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
+        return cad_mesh.mesh
+    return native_mesh(cad_mesh)
 
 
 def _cad_x_range(cad_mesh: Any) -> tuple[float, float]:
@@ -445,12 +445,7 @@ def plan(
     if not np.all(np.isfinite(pts)):
         raise InputError("defect points: non-finite coordinates")
     cad_x = _cad_x_range(cad_mesh)
-    if isinstance(cad_mesh, _native.Mesh):
-        mesh = cad_mesh
-    elif isinstance(getattr(cad_mesh, "mesh", None), _native.Mesh):
-        mesh = cad_mesh.mesh  # an identify.PreparedCad: its BVH is built once for every stage
-    else:
-        mesh = native_mesh(cad_mesh)
+    mesh = _native_cad(cad_mesh)
     obs = [_normalise_obstacle(o) for o in obstacles]
     core = _native_call(_native.plan_points, pts, [float(v) for v in lo], [float(v) for v in hi], mesh,
                         cad_name or "the CAD mesh", frames.T_robot_table, frames.T_table_stage, frames.T_stage_part0,

@@ -91,27 +91,28 @@ fn cell_of(grid: &CylGrid, p: &[f64; 3]) -> Option<usize> {
     (i >= 0 && (i as usize) < grid.n_x).then(|| grid.idx(j, i as usize))
 }
 
-/// The points of each cell, as index lists (cells in row-major order).
-fn group(grid: &CylGrid, points: &[[f64; 3]]) -> (Vec<usize>, Vec<Option<usize>>) {
-    let cells: Vec<Option<usize>> = points.iter().map(|p| cell_of(grid, p)).collect();
-    let mut count = vec![0usize; grid.len()];
-    for c in cells.iter().flatten() {
-        count[*c] += 1;
-    }
-    (count, cells)
+fn cells_of(grid: &CylGrid, points: &[[f64; 3]]) -> Vec<Option<usize>> {
+    points.iter().map(|p| cell_of(grid, p)).collect()
 }
 
 /// Median of `values` per cell of a full-turn `grid` (part-frame `points`, mm; NaN where no
 /// point falls), row-major `(n_phi, n_x)`; an even count gives the mean of the middle two.
 pub fn binned_median(grid: &CylGrid, points: &[[f64; 3]], values: &[f64]) -> Vec<f64> {
-    let (count, cells) = group(grid, points);
+    median_of_cells(grid, &cells_of(grid, points), values)
+}
+
+fn median_of_cells(grid: &CylGrid, cells: &[Option<usize>], values: &[f64]) -> Vec<f64> {
+    let mut count = vec![0usize; grid.len()];
+    for c in cells.iter().flatten() {
+        count[*c] += 1;
+    }
     let mut start = vec![0usize; grid.len() + 1];
     for k in 0..grid.len() {
         start[k + 1] = start[k] + count[k];
     }
     let mut fill = start.clone();
     let mut sorted = vec![0.0; start[grid.len()]];
-    for (v, c) in values.iter().zip(&cells) {
+    for (v, c) in values.iter().zip(cells) {
         if let Some(c) = c {
             sorted[fill[*c]] = *v;
             fill[*c] += 1;
@@ -130,9 +131,14 @@ pub fn binned_median(grid: &CylGrid, points: &[[f64; 3]], values: &[f64]) -> Vec
 /// Under a scallop texture (narrow cusps, wide valleys) the median lies below the mean; the
 /// volume under a surface is its mean height, so volumes come from this.
 pub fn binned_trimmed_mean(grid: &CylGrid, points: &[[f64; 3]], values: &[f64], k_sigma: f64) -> TrimmedMeans {
-    let med = binned_median(grid, points, values);
-    let cells: Vec<Option<usize>> = points.iter().map(|p| cell_of(grid, p)).collect();
-    let offsets: Vec<f64> = values.iter().zip(&cells).filter_map(|(v, c)| c.map(|c| v - med[c])).collect();
+    let cells = cells_of(grid, points);
+    let med = median_of_cells(grid, &cells, values);
+    trimmed_of_cells(grid, &cells, values, &med, k_sigma)
+}
+
+/// [`binned_trimmed_mean`] from the points' cells and the cells' medians, already computed.
+fn trimmed_of_cells(grid: &CylGrid, cells: &[Option<usize>], values: &[f64], med: &[f64], k_sigma: f64) -> TrimmedMeans {
+    let offsets: Vec<f64> = values.iter().zip(cells).filter_map(|(v, c)| c.map(|c| v - med[c])).collect();
     let n_cells = grid.len();
     if offsets.is_empty() {
         return TrimmedMeans { mean: vec![f64::NAN; n_cells], count: vec![0; n_cells], scatter: 0.0 };
@@ -142,7 +148,7 @@ pub fn binned_trimmed_mean(grid: &CylGrid, points: &[[f64; 3]], values: &[f64], 
     let keep = |v: f64, c: usize| scale <= 0.0 || (v - med[c]).abs() <= k_sigma * scale;
     let mut total = vec![0.0; n_cells];
     let mut count = vec![0usize; n_cells];
-    for (v, c) in values.iter().zip(&cells) {
+    for (v, c) in values.iter().zip(cells) {
         if let Some(c) = *c {
             if keep(*v, c) {
                 total[c] += v;
@@ -153,7 +159,7 @@ pub fn binned_trimmed_mean(grid: &CylGrid, points: &[[f64; 3]], values: &[f64], 
     let mean: Vec<f64> = (0..n_cells).map(|k| if count[k] > 0 { total[k] / count[k] as f64 } else { f64::NAN }).collect();
     let mut sq = 0.0;
     let mut kept = 0usize;
-    for (v, c) in values.iter().zip(&cells) {
+    for (v, c) in values.iter().zip(cells) {
         if let Some(c) = *c {
             if keep(*v, c) {
                 sq += (v - mean[c]).powi(2);
@@ -356,10 +362,12 @@ pub fn measure_field(
         )));
     }
     let (cn_phi, cn_x) = (coarse.n_phi, coarse.n_x);
-    let mut med = fill_gaps(&binned_median(&coarse, points, deviation_mm), cn_phi, cn_x, 50);
-    if med.iter().all(|v| *v == 0.0) && !points.iter().any(|p| cell_of(&coarse, p).is_some()) {
+    let cells = cells_of(&coarse, points);
+    if cells.iter().all(|c| c.is_none()) {
         return Err(Error::input("repair loop measurement: no rescan point falls on the planning grid's axial span"));
     }
+    let raw_median = median_of_cells(&coarse, &cells, deviation_mm);
+    let mut med = fill_gaps(&raw_median, cn_phi, cn_x, 50);
     // The region on the coarse grid (nearest planning cell), and a ring of untouched surface.
     let creg: Vec<bool> = (0..cn_phi)
         .flat_map(|j| {
@@ -405,7 +413,7 @@ pub fn measure_field(
         })
         .collect();
     let cell_area = r_ref * grid.dphi * grid.dx;
-    let trimmed = binned_trimmed_mean(&coarse, points, deviation_mm, 3.5);
+    let trimmed = trimmed_of_cells(&coarse, &cells, deviation_mm, &raw_median, 3.5);
     let mut mean = fill_gaps(&trimmed.mean, cn_phi, cn_x, 50);
     let level = ring_level(&mean);
     mean.iter_mut().for_each(|v| *v -= level);
