@@ -169,7 +169,7 @@ pub enum HandEyeError {
         marker_file: String,
         /// The figures.
         #[serde(flatten)]
-        ambiguity: Ambiguity,
+        ambiguity: Box<Ambiguity>,
     },
     /// The markers do not determine T_robot_table's rotation to `limit_deg`.
     #[error(
@@ -195,7 +195,7 @@ pub enum HandEyeError {
         /// Markers used.
         n_used: usize,
         /// Rival assignments found as well (a symptom of the same weakness).
-        ambiguity: Option<Ambiguity>,
+        ambiguity: Option<Box<Ambiguity>>,
     },
     /// A number of the result is not finite.
     #[error("handeye: the result holds non-finite numbers at {paths:?}; refusing to report a transform built on them")]

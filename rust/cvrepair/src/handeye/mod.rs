@@ -422,10 +422,10 @@ pub fn solve(
                         std_basis,
                         covariance_std_deg,
                         n_used,
-                        ambiguity: Some(ambiguity),
+                        ambiguity: Some(Box::new(ambiguity)),
                     }
                 }
-                _ => HandEyeError::AmbiguousAssignment { marker_file: file.to_string(), ambiguity },
+                _ => HandEyeError::AmbiguousAssignment { marker_file: file.to_string(), ambiguity: Box::new(ambiguity) },
             })
         }
     };
