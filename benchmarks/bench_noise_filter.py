@@ -10,7 +10,8 @@ to 0.01 mm, float32 as in an archive. For each noise level: the noise estimate
 measured noise x 1.25 and the pitch-derived floor, as `reconstruct` uses them) followed by
 `laser_to_frame` (frame "part"; abscissa and stretch as `reconstruct.filter_settings` sets them), the keep fraction of clean points and the spike recall; and,
 on 1/10 of the profiles, the same filter given the old default noise z_resolution_mm / 2.
-Points/s count all valid points. Wall clock and CPU time / threads (the idle-core estimate on
+Points/s count all valid points; "estimate+filter+chain" is what `reconstruct` does when no noise
+is given (the issue's "reconstruct + filter" budget). Wall clock and CPU time / threads (the idle-core estimate on
 a shared machine) are both printed. (Not a test: timings depend on the machine and its load.)
 """
 
@@ -59,9 +60,10 @@ def main() -> None:
     f = FilterParams()
     print(f"grid {args.profiles} x {args.points} = {args.profiles * args.points / 1e6:.2f} M points, {threads} rayon threads, "
           f"load average {os.getloadavg()[0]:.1f}")
-    print("| noise mm | measured mm | truth mm | estimate ms | filter+chain M pts/s wall | idle-core est. | kept clean | spike recall "
+    print("| noise mm | measured mm | truth mm | estimate ms | filter+chain M pts/s wall | idle-core est. "
+          "| estimate+filter+chain M pts/s wall | kept clean | spike recall "
           "| old default (z_res/2) M pts/s wall | idle-core | old kept |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for sigma in (0.005, 0.02, 0.08, 0.2):
         x, z, theta, station, T_tl, T_ts, T_sp, spike = make_scan(args.profiles, args.points, sigma)
         valid = np.isfinite(x) & np.isfinite(z)
@@ -86,7 +88,7 @@ def main() -> None:
         clean = valid & ~spike
         truth = float(np.hypot(sigma, Q / np.sqrt(12)))
         print(f"| {sigma} | {s['depth_noise_mm']:.4f} | {truth:.4f} | {t_est.wall * 1e3:.0f} | {n_valid / t_new.wall / 1e6:.1f} | "
-              f"{n_valid / (t_new.cpu / threads) / 1e6:.1f} | {keep[clean].mean():.4f} | {(~keep[spike]).mean():.3f} | "
+              f"{n_valid / (t_new.cpu / threads) / 1e6:.1f} | {n_valid / (t_est.wall + t_new.wall) / 1e6:.1f} | {keep[clean].mean():.4f} | {(~keep[spike]).mean():.3f} | "
               f"{n_sub / t_old.wall / 1e6:.2f} | {n_sub / (t_old.cpu / threads) / 1e6:.2f} | {keep_old[clean[sub]].mean():.3f} |",
               flush=True)
 

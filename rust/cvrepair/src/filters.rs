@@ -655,6 +655,28 @@ enum Branch {
 /// `cols` their columns) whose 4 nearest neighbours on each side lie within `max_index_span`;
 /// [`UNION_UNTRIED`] for the others (near a profile's end or a dropout gap, or a window < 4).
 fn union_verdicts(cols: &[usize], pts: &[(f64, f64)], p: &SpikeParams) -> Vec<u8> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { union_verdicts_avx2(cols, pts, p) };
+        }
+    }
+    union_verdicts_body(cols, pts, p)
+}
+
+/// [`union_verdicts`] compiled for AVX2, so that a lane set of [`union_fit_lanes`] is one
+/// 256-bit register instead of two 128-bit ones (the portable build targets SSE2). FMA is not
+/// enabled: the compiler never fuses a multiply and an add without it, so every rounding is the
+/// scalar path's and the mask stays bit-identical to [`fit_side_k`]'s.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn union_verdicts_avx2(cols: &[usize], pts: &[(f64, f64)], p: &SpikeParams) -> Vec<u8> {
+    union_verdicts_body(cols, pts, p)
+}
+
+#[inline(always)]
+fn union_verdicts_body(cols: &[usize], pts: &[(f64, f64)], p: &SpikeParams) -> Vec<u8> {
     const H: usize = UNION_PER_SIDE;
     let np = pts.len();
     let mut verdict = vec![UNION_UNTRIED; np];
@@ -1391,6 +1413,41 @@ mod tests {
                 assert!(differ.is_empty(), "window {window}, noise {noise_mm}: {} differ, first {:?}", differ.len(), &differ[..differ.len().min(5)]);
             }
         }
+    }
+
+    /// The AVX2 build of the two-sided lanes gives the portable build's verdicts, point for
+    /// point (the reference test above sees only the path this CPU dispatches to).
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_lanes_equal_the_portable_lanes() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        // an arc with a 0.8 mm step, 2 mm spikes and a skipped column every 97, 0.02 mm noise;
+        // judged with a noise of 0.005 mm (most two-sided fits fail), 0.02 and 0.2 mm
+        let n = 4000;
+        let e = normals(2 * n, 31);
+        let cols: Vec<usize> = (0..n).map(|j| j + j / 97).collect();
+        let pts: Vec<(f64, f64)> = (0..n)
+            .map(|j| {
+                let x = -50.0 + 0.025 * cols[j] as f64;
+                let step = if (1200..1800).contains(&j) { 0.8 } else { 0.0 };
+                let spike = if e[n + j] > 2.5 { 2.0 } else { 0.0 };
+                (x, (60.0f64 * 60.0 - x * x).sqrt() + step + spike + 0.02 * e[j])
+            })
+            .collect();
+        let mut seen = [0usize; 4];
+        for noise_mm in [0.005, 0.02, 0.2] {
+            let params = SpikeParams { noise_mm, ..SpikeParams::default() };
+            let portable = union_verdicts_body(&cols, &pts, &params);
+            // SAFETY: AVX2 support checked above.
+            let avx2 = unsafe { union_verdicts_avx2(&cols, &pts, &params) };
+            assert_eq!(portable, avx2, "noise {noise_mm}");
+            for v in portable {
+                seen[v as usize] += 1;
+            }
+        }
+        assert!(seen.iter().all(|&c| c >= 8), "every verdict must occur: {seen:?}");
     }
 
     /// A hole floor of 2-3 pixels beside a mixed pixel (the paper scanner's marker holes at
