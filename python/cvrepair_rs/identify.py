@@ -53,6 +53,7 @@ import os
 import threading
 import time
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -386,6 +387,9 @@ def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
     g = insp.deviation_map
     lim = insp.colour_limit_mm()
     fig = agg_figure(figsize=(10, 5.5), dpi=110)
+    # the margins tight_layout finds for this figure (its labels' sizes do not depend on the
+    # data), set directly: tight_layout draws the figure once more to measure them
+    fig.subplots_adjust(**_MAP_MARGINS)
     ax = fig.subplots()
     shown = np.where(g.covered if g.covered is not None else g.count > 0, g.smoothed_mm, np.nan)
     extent = (g.x_mm[0] - g.grid.dx / 2, g.x_mm[-1] + g.grid.dx / 2, 0.0, 360.0)
@@ -402,16 +406,19 @@ def plot_deviation_map(insp: Inspection, path: str | os.PathLike[str]) -> None:
                    inside, levels=[0.5], colors="k", linewidths=0.8)
     for d in insp.defects:
         x, y, z = d["peak_mm"]
-        ax.annotate(f"#{d['id']} {d['kind']}\n{d['volume_mm3']:.1f} mm$^3$, {d['max_height_mm']:.2f} mm",
+        ax.annotate(f"#{d['id']} {d['kind']}\n{d['volume_mm3']:.1f} mm³, {d['max_height_mm']:.2f} mm",
                     (x, np.degrees(np.arctan2(z, y)) % 360), fontsize=8, ha="left", va="bottom",
                     bbox={"boxstyle": "round", "fc": "white", "alpha": 0.8})
     ax.set_xlabel("x along the part axis, mm (part frame)")
     ax.set_ylabel("phi (part azimuth) about +x, deg")
     t = insp.thresholds
     ax.set_title(f"deviation map: {len(insp.defects)} defect(s); noise {t['noise_sigma_mm']:.3f} mm, "
-                 f"threshold {t['seed_threshold_mm']:.3f} mm (map), min area {t['min_area_mm2']} mm$^2$", fontsize=9)
-    fig.tight_layout()
+                 f"threshold {t['seed_threshold_mm']:.3f} mm (map), min area {t['min_area_mm2']} mm²", fontsize=9)
     save_png(fig, path)
+
+
+#: subplot margins of :func:`plot_deviation_map` (figure fractions)
+_MAP_MARGINS = {"left": 0.0714, "right": 0.985, "bottom": 0.1056, "top": 0.9361, "wspace": 0.2}
 
 
 def _block_mean(a: np.ndarray, f0: int, f1: int) -> np.ndarray:
@@ -450,7 +457,7 @@ def plot_deviation_3d(insp: Inspection, path: str | os.PathLike[str], max_points
             for j in range(i + 1, 8):
                 if np.sum(corners[i] != corners[j]) == 1:
                     ax.plot(*zip(corners[i], corners[j]), color="k", lw=0.6)
-        ax.text(*hi, f"#{dd['id']} {dd['kind']} {dd['volume_mm3']:.0f} mm$^3$", fontsize=8)
+        ax.text(*hi, f"#{dd['id']} {dd['kind']} {dd['volume_mm3']:.0f} mm³", fontsize=8)
     # column by column: numpy reduces an (N, 3) array along axis 0 several times slower
     p_min = np.array([pts[:, k].min() for k in range(3)])
     p_max = np.array([pts[:, k].max() for k in range(3)])
@@ -644,6 +651,21 @@ class PreparedCad:
         self.sharp_edge_segments((params or IdentifyParams()).sharp_edge_angle_deg)
         return self
 
+    def prepare_in_background(self, params: IdentifyParams | None = None) -> Future[PreparedCad]:
+        """:meth:`prepare` in a worker thread; its future (``result()`` returns ``self`` or
+        raises the build's error). The native build releases the GIL, so the caller's work
+        meanwhile (checking the mesh, reconstructing the scan) runs beside it. Nothing to do
+        (the future is done at once) when both are built already."""
+        if self._mesh is not None and (params or IdentifyParams()).sharp_edge_angle_deg in self._segments:
+            done: Future[PreparedCad] = Future()
+            done.set_result(self)
+            return done
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvrepair-prepare-cad")
+        try:
+            return pool.submit(self.prepare, params)
+        finally:
+            pool.shutdown(wait=False)  # the thread ends with its one job
+
     @property
     def axis_radius_range_mm(self) -> tuple[float, float]:
         """(min, max) distance of the vertices from the part axis (+x_P through the origin), mm:
@@ -713,8 +735,10 @@ def identify(
         scan = archive.read_scan(scan, load_intensity=False)  # the stage does not use it
         lap("read")
     cad = PreparedCad.from_mesh(cad_mesh)
+    # the native mesh and its sharp edges are built while the mesh is checked and the scan
+    # reconstructed (the wait for them, if any, is counted in prepare_cad too)
+    cad_built = cad.prepare_in_background(params)
     check_prepared(cad)
-    mesh = cad.mesh
     lap("prepare_cad")
     notes: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
@@ -737,6 +761,8 @@ def identify(
     if read_here:
         del scan  # the profiles are in the cloud now; the archive's arrays need not stay resident
     lap("reconstruct")
+    mesh = cad_built.result().mesh
+    lap("prepare_cad")
     scan_noise = noise.to_dict() | {"spike_filter_noise_mm": cloud.filter_noise_mm,
                                     "spike_filter_floor_mm": cloud.filter_floor_mm}
     # registration, signed deviation, segmentation and figures: cvrepair::identify (moves the
