@@ -9,6 +9,7 @@
 //! still usable for unsigned queries and [`Mesh::is_oriented`] says so.
 
 use nalgebra::Point3;
+use rayon::prelude::*;
 use parry3d_f64::shape::{TriMesh, TriMeshFlags};
 
 use crate::error::{Error, Result};
@@ -127,13 +128,16 @@ pub(crate) fn kept_triangles(
 /// A closed, consistently oriented surface has every directed edge exactly once and its
 /// reverse exactly once; only then do pseudo-normal signs mean inside/outside everywhere.
 fn is_closed_and_consistent(indices: &[[u32; 3]]) -> bool {
-    let mut directed = std::collections::HashMap::with_capacity(indices.len() * 3);
-    for t in indices {
-        for k in 0..3 {
-            *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0u32) += 1;
-        }
+    // sorted directed edges instead of a hash map of their counts: each must occur once, and
+    // the set of reversed edges must be the same set
+    let mut directed: Vec<(u32, u32)> = indices.iter().flat_map(|t| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])]).collect();
+    directed.par_sort_unstable();
+    if directed.windows(2).any(|w| w[0] == w[1]) {
+        return false;
     }
-    directed.iter().all(|(&(a, b), &n)| n == 1 && directed.get(&(b, a)) == Some(&1))
+    let mut reversed: Vec<(u32, u32)> = directed.iter().map(|&(a, b)| (b, a)).collect();
+    reversed.par_sort_unstable();
+    directed == reversed
 }
 
 /// A triangle mesh as a file stores it: vertices (mm, the file's own frame) and triangles.
@@ -243,5 +247,35 @@ mod tests {
         let m = Mesh::new(&v, &f[..2]).unwrap();
         assert!(!m.is_oriented());
         assert_eq!(m.num_triangles(), 2);
+    }
+    /// The previous check (a hash map of directed-edge counts), the reference.
+    fn is_closed_and_consistent_reference(indices: &[[u32; 3]]) -> bool {
+        let mut directed = std::collections::HashMap::with_capacity(indices.len() * 3);
+        for t in indices {
+            for k in 0..3 {
+                *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0u32) += 1;
+            }
+        }
+        directed.iter().all(|(&(a, b), &n)| n == 1 && directed.get(&(b, a)) == Some(&1))
+    }
+
+    #[test]
+    fn sorted_edge_check_agrees_with_the_hash_map_reference() {
+        let (_, f) = tetra();
+        let mut cases: Vec<(Vec<[u32; 3]>, bool)> = vec![(f.clone(), true)];
+        cases.push((f[1..].to_vec(), false)); // a hole
+        let mut flipped = f.clone();
+        flipped[0].swap(1, 2);
+        cases.push((flipped, false)); // one face wound the other way
+        let mut doubled = f.clone();
+        doubled.push(f[0]);
+        cases.push((doubled, false)); // a face twice
+        let mut two = f.clone();
+        two.extend(f.iter().map(|t| [t[0] + 4, t[1] + 4, t[2] + 4]));
+        cases.push((two, true)); // two closed shells
+        for (faces, expected) in cases {
+            assert_eq!(is_closed_and_consistent(&faces), expected, "{faces:?}");
+            assert_eq!(is_closed_and_consistent_reference(&faces), expected, "{faces:?}");
+        }
     }
 }

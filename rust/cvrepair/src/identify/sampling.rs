@@ -122,8 +122,11 @@ fn scan_order_sampling(points: &[[f64; 3]], profile: &[i32], index: &[i32], stat
     let mut runs: Vec<usize> = (1..n).into_par_iter().filter(|&k| profile[k] != profile[k - 1]).collect();
     runs.insert(0, 0);
     runs.push(n);
-    let [s1, x1, l1] = step_medians(points, partners(points, profile, index, station, &runs, false));
-    let [s2, x2, l2] = step_medians(points, partners(points, profile, index, station, &runs, true));
+    // the two kinds side by side: each ends in three serial selections
+    let ([s1, x1, l1], [s2, x2, l2]) = rayon::join(
+        || step_medians(points, partners(points, profile, index, station, &runs, false)),
+        || step_medians(points, partners(points, profile, index, station, &runs, true)),
+    );
     Sampling { step_phi_mm: s1 + s2, step_x_mm: x1 + x2, step_index_mm: l1, step_profile_mm: l2 }
 }
 
