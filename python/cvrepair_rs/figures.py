@@ -9,7 +9,6 @@ draw the figure a second time to measure it).
 from __future__ import annotations
 
 import os
-import threading
 from typing import Any
 
 
@@ -32,29 +31,3 @@ def save_png(fig: Any, path: str | os.PathLike[str], dpi: float | None = None) -
     if dpi is not None:
         kwargs["dpi"] = dpi
     fig.savefig(path, **kwargs)
-
-
-def _preload() -> None:
-    # errors are not this thread's to report: the figure that needs the module imports it
-    # again and raises there
-    try:
-        from matplotlib import colormaps, font_manager
-        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
-        from matplotlib.figure import Figure  # noqa: F401
-        from mpl_toolkits.mplot3d import Axes3D  # noqa: F401
-
-        font_manager.findfont(font_manager.FontProperties())
-        colormaps["RdBu_r"]
-    except Exception:  # noqa: BLE001
-        pass
-
-
-def preload_in_background() -> threading.Thread:
-    """Import matplotlib's figure, Agg and 3-D modules and look up the default font in a daemon
-    thread, returned started: about a second of single-threaded Python that a command can
-    overlap with native work which has released the GIL (identify's stage), instead of paying
-    for it when the first figure is drawn. Importing concurrently is safe (the import system
-    locks each module); join the thread before drawing to take the time out of the figures'."""
-    thread = threading.Thread(target=_preload, name="cvrepair-preload-figures", daemon=True)
-    thread.start()
-    return thread

@@ -30,7 +30,6 @@ def register(app: typer.Typer) -> None:
         with user_errors():
             from cvrepair_rs.archive import read_scan
             from cvrepair_rs.errors import InputError
-            from cvrepair_rs.figures import preload_in_background
             from cvrepair_rs.identify import IdentifyParams, identify
             from cvrepair_rs.results import read_calibration
 
@@ -53,13 +52,9 @@ def register(app: typer.Typer) -> None:
             # given the path, identify reads the archive itself and drops its profiles once they
             # are reconstructed (a Scan held here would stay resident through the whole stage)
             del scan
-            # matplotlib's imports (for the figures written at the end) run while the stage's
-            # native code has released the GIL
-            preload = preload_in_background()
             insp = identify(archive, calib, cad, params=params, mounting=mounting, allow_nominal=allow_nominal)
             for msg in insp.warnings:
                 console.print(f"[yellow]warning[/]: {msg}", highlight=False)
-            preload.join()
             with staged_output(out) as stage:
                 insp.write(stage.path)
             reg = insp.registration
