@@ -11,7 +11,7 @@ import trimesh
 
 from cvrepair_rs import archive, io
 from cvrepair_rs.errors import InputError
-from cvrepair_rs.identify import PreparedCad, identify
+from cvrepair_rs.identify import IdentifyParams, PreparedCad, identify
 
 
 @pytest.fixture(scope="module")
@@ -152,3 +152,17 @@ def test_sharp_edges_of_a_fresh_prepared_cad_do_not_wait_on_its_own_lock(lump):
     worker.join(timeout=60)
     assert done, "sharp_edge_segments() on a fresh PreparedCad did not return within 60 s"
     assert cad.native_builds == 1 and len(done[0]) > 0
+
+
+def test_background_preparation_builds_once_and_equals_prepare(lump):
+    stl, _, _ = lump
+    angle = IdentifyParams().sharp_edge_angle_deg
+    cad = PreparedCad.from_mesh(stl)
+    built = cad.prepare_in_background()
+    assert built.result(timeout=120) is cad and cad.native_builds == 1
+    reference = PreparedCad.from_mesh(stl).prepare()
+    np.testing.assert_array_equal(cad.sharp_edge_segments(angle), reference.sharp_edge_segments(angle))
+    assert cad.sharp_edge_segments(angle).shape[0] > 0
+    # prepared already: a finished future, nothing built again
+    again = cad.prepare_in_background()
+    assert again.done() and again.result() is cad and cad.native_builds == 1
