@@ -30,7 +30,12 @@ from pathlib import Path
 
 
 def make_archives(root: Path, n: int, preset: str, quick: bool = False) -> tuple[list[Path], Path, Path]:
-    """n clay-lump archives (seeds 0..n-1), a calibration.json and the pipe CAD."""
+    """n clay-lump archives (seeds 0..n-1), a calibration.json and the pipe CAD; reused from
+    ``root`` when a previous run with ``--keep root`` left them there."""
+    cached = [root / "scans" / f"clay_lump_{seed:03d}.h5" for seed in range(n)]
+    cads = sorted(root.glob("sim0/*.stl"))
+    if (root / "calibration.json").exists() and cads and all(p.exists() for p in cached):
+        return cached, root / "calibration.json", cads[0]
     from cvrepair_rs.archive import read_scan
     from cvrepair_rs.calibrate import calibrate, write_calibration
     from cvrepair_rs.sim import SimConfig, simulate
@@ -113,7 +118,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--archives", type=int, default=8)
     ap.add_argument("--preset", default="paper")
-    ap.add_argument("--keep", type=Path, default=None, help="keep the data in this folder")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the data in this folder (and reuse it next time)")
     ap.add_argument("--quick", action="store_true", help="the preset's coarser (quick) scans")
     ap.add_argument("--dask", action="store_true", help="also run on a Dask LocalCluster (2 processes x 1 thread)")
     ap.add_argument("--no-profile", action="store_true", help="skip the cProfile time split")

@@ -897,8 +897,8 @@ impl Stock {
             .par_chunks(self.grid.n_x)
             .enumerate()
             .map(|(j, row)| self.row_chip(j, row, &placed, mv, lat_dir, &mut Vec::new()))
-            .reduce(ChipStats::default, ChipStats::merge);
-        Ok(stats.finish())
+            .collect::<Vec<_>>();
+        Ok(merge_in_row_order(stats).finish())
     }
 
     /// Remove what one move sweeps and return the chip it removed (exactly what
@@ -920,8 +920,8 @@ impl Stock {
                 }
                 acc
             })
-            .reduce(ChipStats::default, ChipStats::merge);
-        Ok(stats.finish())
+            .collect::<Vec<_>>();
+        Ok(merge_in_row_order(stats).finish())
     }
 
     fn prepare_engagement(&self, mv: &Move, cutter: &Cutter, tolerance_mm: f64) -> Result<(Vec<Placed>, V3)> {
@@ -1007,6 +1007,13 @@ impl Stock {
         }
         Ok((v, f))
     }
+}
+
+/// The rows' chips added in row order: a rayon `reduce` adds them in an order that follows work
+/// stealing, so the chip's float sums (and the compliance model's deflection) would differ in
+/// their last bits between runs of the same cut.
+fn merge_in_row_order(rows: Vec<ChipStats>) -> ChipStats {
+    rows.into_iter().fold(ChipStats::default(), ChipStats::merge)
 }
 
 #[cfg(test)]
@@ -1168,6 +1175,25 @@ mod tests {
             // most step over the slope.
             assert!(worst < step, "{kind:?}: sweep exceeds the sampled union by {worst}");
             assert!(exact.volume() < field(1440, 161).volume());
+        }
+    }
+
+    #[test]
+    fn engagement_is_the_same_bits_on_any_thread_count() {
+        let (nt, nx) = (3600, 121);
+        let f = Stock::new(-30.0, 30.0, nt, nx, R0).unwrap();
+        let cutter = Cutter::new(CutterKind::Ball, 3.0, 40.0).unwrap();
+        let mv = Move { start: [-8.0, 1.0, R0 - 0.7], end: [9.0, -2.0, R0 - 0.4], axis_start: [0.0, 0.1, -1.0], axis_end: [0.05, 0.0, -1.0] };
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| (f.engagement(&mv, &cutter, 0.01).unwrap(), f.clone().cut_engaged(&mv, &cutter, 0.01).unwrap()))
+        };
+        let (one, one_cut) = on(1);
+        assert!(one.volume_mm3 > 1.0, "the move must cut: {one:?}");
+        for threads in [2, 3, 5] {
+            let (e, cut) = on(threads);
+            assert_eq!(e, one, "{threads} threads");
+            assert_eq!(cut, one_cut, "{threads} threads");
         }
     }
 

@@ -54,6 +54,10 @@ use crate::error::{Error, Result};
 pub use factor::{Kernel, Method};
 pub use target::{CloudTarget, MeshTarget, Target};
 
+/// Correspondences per partial sum of the normal equations (one rayon task each). The
+/// partials are added in order, so the sum does not depend on the thread count or scheduling.
+const NORMALS_CHUNK: usize = 4096;
+
 /// ICP settings. Lengths are in the data's units; `None`/empty means "derive from the data".
 ///
 /// Serialised (serde) with the field names of `cvrepair_rs.register.ICPParams`, i.e. of the
@@ -446,7 +450,7 @@ fn run_level(
                 source.len()
             )));
         }
-        let mut abs_r: Vec<f64> = matches
+        let abs_r: Vec<f64> = matches
             .par_iter()
             .map(|(q, m)| factor::residual(method, q, &m.point, m.normal.as_ref()).abs())
             .collect();
@@ -477,17 +481,23 @@ fn run_level(
             .sqrt()
             .max(1e-12 * target.extent().max(1e-300));
         let inv_l = 1.0 / l;
-        let acc = matches
-            .par_iter()
-            .zip(abs_r.par_iter_mut())
-            .fold(factor::Normals::zero, |mut acc, ((q, m), r)| {
-                if *r <= trim_cut {
-                    let w = p.kernel.weight(*r, k_thr);
-                    acc.add(method, q, &m.point, m.normal.as_ref(), w, &c, inv_l);
+        // Fixed chunks summed in chunk order: rayon's fold/reduce tree follows work stealing,
+        // so its float sums (and the registration's last bits) would differ between runs.
+        let partials: Vec<factor::Normals> = matches
+            .par_chunks(NORMALS_CHUNK)
+            .zip(abs_r.par_chunks(NORMALS_CHUNK))
+            .map(|(ms, rs)| {
+                let mut acc = factor::Normals::zero();
+                for ((q, m), r) in ms.iter().zip(rs) {
+                    if *r <= trim_cut {
+                        let w = p.kernel.weight(*r, k_thr);
+                        acc.add(method, q, &m.point, m.normal.as_ref(), w, &c, inv_l);
+                    }
                 }
                 acc
             })
-            .reduce(factor::Normals::zero, factor::Normals::merge);
+            .collect();
+        let acc = partials.into_iter().fold(factor::Normals::zero(), factor::Normals::merge);
         if !(acc.weight_sum > 0.0) {
             return Err(Error::Registration(format!(
                 "every correspondence got zero weight (kernel {} with scale {sigma:.3e}); \

@@ -145,6 +145,28 @@ fn recovers_a_known_transform_point_to_mesh() {
     assert!(r.iterations >= r.iterations_per_level.len());
 }
 
+/// The registration is the same bits on any thread count (its sums are added in a fixed order),
+/// so the same scan gives the same defects.json on every machine and every run.
+#[test]
+fn registration_is_the_same_bits_on_any_thread_count() {
+    let mut rng = Rng(7);
+    let mesh = surface_mesh(0.5);
+    let target = MeshTarget::new(&mesh);
+    let truth = rigid(Vector3::new(0.4, -1.0, 0.7), 4.0, Vector3::new(-3.0, 2.0, 1.0));
+    let part = source_with_outliers(&mut rng, 40_000, 0.1);
+    let source = apply(&truth.try_inverse().unwrap(), &part);
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| register(&source, &target, &Matrix4::identity(), &IcpParams::default()).unwrap())
+    };
+    let one = on(1);
+    for threads in [2, 3, 5] {
+        let r = on(threads);
+        assert_eq!(r.transform, one.transform, "{threads} threads");
+        assert_eq!(r.iterations, one.iterations, "{threads} threads");
+    }
+}
+
 /// Closed cylinder of radius `r` along x from 0 to `len`, `seg` segments around.
 fn cylinder_mesh(r: f64, len: f64, seg: usize, rings: usize) -> Mesh {
     let mut v = Vec::new();
