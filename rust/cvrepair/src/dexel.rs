@@ -706,7 +706,10 @@ impl Stock {
     /// `r^2 / 2 dphi` in phi per ray).
     pub fn volume(&self) -> f64 {
         let (dth, dx) = (self.d_phi(), self.dx());
-        self.r
+        // rows in parallel, then added in row order: a parallel sum's order (and its last bits)
+        // would vary from run to run
+        let rows: Vec<f64> = self
+            .r
             .par_chunks(self.grid.n_x)
             .map(|row| {
                 row.iter()
@@ -717,9 +720,8 @@ impl Stock {
                     })
                     .sum::<f64>()
             })
-            .sum::<f64>()
-            * dth
-            * dx
+            .collect();
+        rows.iter().sum::<f64>() * dth * dx
     }
 
     /// Place each piece on the grid (rows and columns its bounding box covers); pieces that lie
@@ -1186,14 +1188,19 @@ mod tests {
         let mv = Move { start: [-8.0, 1.0, R0 - 0.7], end: [9.0, -2.0, R0 - 0.4], axis_start: [0.0, 0.1, -1.0], axis_end: [0.05, 0.0, -1.0] };
         let on = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| (f.engagement(&mv, &cutter, 0.01).unwrap(), f.clone().cut_engaged(&mv, &cutter, 0.01).unwrap()))
+            pool.install(|| {
+                let mut g = f.clone();
+                let cut = g.cut_engaged(&mv, &cutter, 0.01).unwrap();
+                (f.engagement(&mv, &cutter, 0.01).unwrap(), cut, g.volume())
+            })
         };
-        let (one, one_cut) = on(1);
+        let (one, one_cut, one_volume) = on(1);
         assert!(one.volume_mm3 > 1.0, "the move must cut: {one:?}");
         for threads in [2, 3, 5] {
-            let (e, cut) = on(threads);
+            let (e, cut, volume) = on(threads);
             assert_eq!(e, one, "{threads} threads");
             assert_eq!(cut, one_cut, "{threads} threads");
+            assert_eq!(volume.to_bits(), one_volume.to_bits(), "{threads} threads");
         }
     }
 
