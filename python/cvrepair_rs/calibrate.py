@@ -97,7 +97,7 @@ def _scan_label(scan: Scan) -> str:
 def _as_scans(scans: Sequence[Scan | str | os.PathLike[str]] | Scan | str | os.PathLike[str]) -> list[Scan]:
     if isinstance(scans, (Scan, str, os.PathLike)):
         scans = [scans]
-    out = [s if isinstance(s, Scan) else read_scan(s) for s in scans]
+    out = [s if isinstance(s, Scan) else read_scan(s, load_intensity=False) for s in scans]
     if not out:
         raise InputError("calibrate: no scans given; expected a cross-section archive (and a longitudinal one)")
     return out

@@ -2,12 +2,31 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import typer
 
 from cvrepair_rs.commands._common import (aliased, check_inputs, check_number, check_output, console, load_params, make_params,
                                           staged_output, user_errors)
+
+
+def _figures_warm_up() -> threading.Thread:
+    """Start :func:`cvrepair_rs.calibration_figures.warm_up` (matplotlib's imports, fonts and
+    text caches) on a thread, to run while the native stage computes with the GIL released. A
+    failure there is left to the figures themselves, which import and draw the same again."""
+
+    def run() -> None:
+        try:
+            from cvrepair_rs.calibration_figures import warm_up
+
+            warm_up()
+        except Exception:  # noqa: BLE001 - write_figures repeats it and reports the error
+            pass
+
+    thread = threading.Thread(target=run, name="calibration-figures-warm-up", daemon=True)
+    thread.start()
+    return thread
 
 
 def register(app: typer.Typer) -> None:
@@ -38,12 +57,14 @@ def register(app: typer.Typer) -> None:
                                                      "--fix-radius": ("fit_radius", not fix_radius),
                                                      "--require-alpha-rc": ("require_alpha_rc", require_alpha_rc)},
                                  sections.get("calibration"))
-            scans = [read_scan(p) for p in archives]
+            scans = [read_scan(p, load_intensity=False) for p in archives]
+            warm = _figures_warm_up() if figures else None
             cal = calibrate(scans, radius_mm=radius_mm, params=params)
             with staged_output(out) as stage:
                 path = write_calibration(stage.path / "calibration.json", cal)
                 figure_paths = []
                 if figures:
+                    warm.join()
                     from cvrepair_rs.calibration_figures import write_figures
 
                     figure_paths = write_figures(scans, cal, stage.path)
