@@ -133,9 +133,13 @@ struct Cell {
 }
 
 fn cell() -> Cell {
-    // A slide tilted 0.6 deg (the laser planes are not perpendicular to the axis) with lateral
-    // errors per station; the first station's pose is the gauge, so it carries the tilt only.
-    let tilt = rotation([0.0, 0.6, 0.8], 0.6);
+    cell_tilted(0.6)
+}
+
+/// A slide tilted `tilt_deg` (the laser planes are not perpendicular to the axis) with lateral
+/// errors per station; the first station's pose is the gauge, so it carries the tilt only.
+fn cell_tilted(tilt_deg: f64) -> Cell {
+    let tilt = rotation([0.0, 0.6, 0.8], tilt_deg);
     let cross_true = [40.0, 90.0, 140.0]
         .iter()
         .enumerate()
@@ -447,4 +451,33 @@ fn an_axial_datum_measures_the_longitudinal_mounts_position_along_the_axis() {
     let rec = lo.axial_position.as_ref().unwrap();
     assert!(!rec.measured && rec.datum.is_none() && rec.x_S_mm_std == lo.T_table_laser_std[0][0][3], "{rec:?}");
     assert!(plain.notes.iter().any(|n| n.contains("position along the rotation axis is not measured")), "{:?}", plain.notes);
+}
+
+/// The tilt-prior rule (docs/calibration.md, section 4) widens the cross-section laser's prior
+/// exactly when the data alone (the fit without a prior) put its tilt outside the tolerance,
+/// including where the prior's pull moves the fit with the prior across it (noisy profiles: the
+/// tilt is seen to second order only, its data-only std here ~0.1-0.2 deg) and where the stage
+/// decides from the fit with the prior without solving the data alone (`data_tilt_bound`).
+#[test]
+fn the_tilt_prior_widens_exactly_when_the_data_alone_leave_the_tolerance() {
+    let tolerance = CalibrateParams::default().tilt_prior_deg;
+    let data_only = CalibrateParams { tilt_prior_deg: 0.0, ..CalibrateParams::default() };
+    let mut near = 0;
+    for sigma in [0.004, 0.02] {
+        for tilt in [0.3, 0.42, 0.46, 0.5, 0.54, 0.58, 0.7] {
+            let s = make_scans(&cell_tilted(tilt), sigma, 3, 1.0);
+            let free = run_mounts(&s, 3, sigma, &data_only, 1).unwrap();
+            let data_tilt = free.mounts.get("cross-section slide").unwrap().laser_tilt_deg;
+            let cal = run_mounts(&s, 3, sigma, &CalibrateParams::default(), 1).unwrap();
+            let fit_tilt = cal.mounts.get("cross-section slide").unwrap().laser_tilt_deg;
+            let widened = cal.notes.iter().any(|n| n.contains("prior widened"));
+            assert_eq!(widened, data_tilt > tolerance,
+                       "sigma {sigma} mm, true tilt {tilt} deg: data-only tilt {data_tilt} deg, fit {fit_tilt} deg, widened {widened}");
+            if !widened && (data_tilt - fit_tilt).abs() > 0.002 {
+                near += 1;
+            }
+        }
+    }
+    // The sweep must include fits the prior pulled measurably, or it would not test the bound.
+    assert!(near >= 2, "only {near} fits kept their prior with a measurable pull");
 }

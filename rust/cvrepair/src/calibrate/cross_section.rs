@@ -4,7 +4,7 @@
 use nalgebra::{DMatrix, Matrix4, Vector3};
 
 use crate::calibrate::error::{fit_error, CalibrateError};
-use crate::calibrate::joint::{joint, JointSetup};
+use crate::calibrate::joint::{joint, joint_with_start, JointSetup};
 use crate::calibrate::paper::{centre_model, line_through, paper_method, PaperMethod};
 use crate::calibrate::profiles::{check_station_coverage, profile_fits, ProfileFits};
 use crate::calibrate::propagate::{apply_step, flat_stack, propagate, Figures};
@@ -127,10 +127,43 @@ fn tilt_of(fit: &JointFit, start_normal: &Vector3<f64>) -> f64 {
     col(&fit.model.t_stage_laser[0], 1).dot(start_normal).abs().clamp(-1.0, 1.0).acos().to_degrees()
 }
 
+/// Margin on the prior's pull in [`data_tilt_bound`]: the fit's sandwich covariance stands in
+/// for the data's inverse curvature, and the pull is a linearisation.
+const PULL_MARGIN: f64 = 4.0;
+
+/// Upper bound (deg) on the tilt the data alone would put the laser at, from the fit with the
+/// tilt prior (std `prior_deg` on the rotations about y_S and z_S, centred on the poses
+/// `prior_centre` the fit started from). Both solve the same data, so near the solution they
+/// differ by the prior's pull `C_d P (x - x_c)`: `P = I / prior^2`, `x - x_c` the fit's rotation
+/// away from the prior's centre, `C_d` the data-only covariance of the two rotations, whose
+/// eigenvalues are `l / (1 - l / prior^2)` of the fit's (`C_d^-1 = C^-1 - P`). A rotation by
+/// `|w|` turns the normal by at most `|w|`, so the data's tilt is at most the fit's plus
+/// [`PULL_MARGIN`] pulls. None when the prior weighs as much as the data (an eigenvalue of `C`
+/// of half the prior's variance or more): only the data-only solve can tell then.
+pub(crate) fn data_tilt_bound(fit: &JointFit, prior_centre: &[Matrix4<f64>], start_normal: &Vector3<f64>, prior_deg: f64) -> Option<f64> {
+    let c = &fit.covariance;
+    if c.nrows() < 3 || prior_centre.is_empty() || fit.model.t_stage_laser.is_empty() || !(prior_deg > 0.0) {
+        return None;
+    }
+    let (a, b, d) = (c[(1, 1)], c[(1, 2)], c[(2, 2)]);
+    let l_max = 0.5 * (a + d) + (0.25 * (a - d) * (a - d) + b * b).sqrt();
+    let rho = l_max / prior_deg.to_radians().powi(2);
+    if !(rho.is_finite() && (0.0..0.5).contains(&rho)) {
+        return None;
+    }
+    let turn = rot(&fit.model.t_stage_laser[0]) * rot(&prior_centre[0]).transpose();
+    let moved = ((turn.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let pull_deg = (rho / (1.0 - rho) * moved).to_degrees();
+    let bound = tilt_of(fit, start_normal) + PULL_MARGIN * pull_deg;
+    bound.is_finite().then_some(bound)
+}
+
 /// The cross-section joint fit with the laser-tilt prior, widened where the data pull against
 /// it (docs/calibration.md, section 4): also solved without the prior, and when that puts the
 /// tilt outside the prior's width the prior becomes hypot(tolerance, data tilt) and the fit is
-/// repeated. Returns (fit, prior width used in deg, why it was widened or "").
+/// repeated. The data-only solve is skipped when [`data_tilt_bound`] already keeps the data's
+/// tilt inside the tolerance (the rule then keeps the prior whatever that solve gives).
+/// Returns (fit, prior width used in deg, why it was widened or "").
 fn tilt_prior_fit(
     grid: &Grid,
     poses0: &[Matrix4<f64>],
@@ -150,7 +183,10 @@ fn tilt_prior_fit(
     setup.prior = vec![0.0; n];
     setup.prior[1] = params.tilt_prior_deg.to_radians();
     setup.prior[2] = params.tilt_prior_deg.to_radians();
-    let fit = joint(grid, poses0, centre0, r0, setup, params).map_err(|e| fit_error(label, e))?;
+    let (fit, prior_centre) = joint_with_start(grid, poses0, centre0, r0, setup, params).map_err(|e| fit_error(label, e))?;
+    if data_tilt_bound(&fit, &prior_centre, &start_normal, params.tilt_prior_deg).is_some_and(|b| b <= params.tilt_prior_deg) {
+        return Ok((fit, params.tilt_prior_deg, String::new()));
+    }
     let free_setup = JointSetup { prior: vec![0.0; n], ..setup.clone() };
     let free_fit = match joint(grid, poses0, centre0, r0, &free_setup, params) {
         Ok(f) => f,

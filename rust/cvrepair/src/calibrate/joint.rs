@@ -74,6 +74,19 @@ pub(crate) fn joint(
     setup: &JointSetup,
     params: &CalibrateParams,
 ) -> Result<JointFit> {
+    joint_with_start(grid, poses, centre, radius, setup, params).map(|(fit, _)| fit)
+}
+
+/// [`joint`], also returning the laser poses `T_S_Lk` the full-data fit started from: its
+/// priors are centred there (the coarse solution, or `poses` when there is no coarse pass).
+pub(crate) fn joint_with_start(
+    grid: &Grid,
+    poses: &[Matrix4<f64>],
+    centre: [f64; 4],
+    radius: f64,
+    setup: &JointSetup,
+    params: &CalibrateParams,
+) -> Result<(JointFit, Vec<Matrix4<f64>>)> {
     let stride = (grid.m / 300).max(1);
     let mut init = CylinderModel { t_stage_laser: poses.to_vec(), centre, radius };
     if stride > 1 {
@@ -84,5 +97,6 @@ pub(crate) fn joint(
         init = coarse.model;
     }
     let iters = if stride == 1 { params.max_iter } else { 1 };
-    fit_on(&grid.x, &grid.z, grid.m, grid.p, &grid.theta, &grid.station, &init, setup, params, iters)
+    let fit = fit_on(&grid.x, &grid.z, grid.m, grid.p, &grid.theta, &grid.station, &init, setup, params, iters)?;
+    Ok((fit, init.t_stage_laser))
 }
