@@ -79,19 +79,20 @@ def main() -> None:
     print(f"cross-section: radius {cal['radius_mm'] - 25:+.5f} mm (std {cal['radius_mm_std']:.5f}), "
           f"alpha_rc {cal['alpha_rc_deg'] - tr['alpha_rc_deg']:+.5f} deg (std {cal['alpha_rc_deg_std']:.5f}), "
           f"d_rc {cal['d_rc_mm'] - tr['d_rc_mm']:+.5f} mm (std {cal['d_rc_mm_std']:.5f})")
-    # The CLI end to end (imports, reading, calibrate, calibration.json, the three figures), as
-    # the cell runs it; the package of this checkout is the one run.
+    # The CLI end to end (imports, reading, calibrate, calibration.json, with and without the
+    # three figures), as the cell runs it; the package of this checkout is the one run.
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "python"))
-    with tempfile.TemporaryDirectory() as out:
-        cli = []
-        for _ in range(a.repeat):
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "cvrepair_rs.cli", "calibrate", str(xs_path), str(lo_path), "--out", out],
-                           env=env, check=True, stdout=subprocess.DEVNULL)
-            cli.append(time.perf_counter() - t0)
-    load = os.getloadavg()
-    print(f"python -m cvrepair_rs.cli calibrate (with figures): wall best {min(cli):.2f} s, median {np.median(cli):.2f} s "
-          f"over {a.repeat} runs; load average {load[0]:.1f}; budget <= 5 s")
+    for flag in ("--figures", "--no-figures"):
+        with tempfile.TemporaryDirectory() as out:
+            cli = []
+            for _ in range(a.repeat):
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-m", "cvrepair_rs.cli", "calibrate", str(xs_path), str(lo_path), "--out", out,
+                                flag], env=env, check=True, stdout=subprocess.DEVNULL)
+                cli.append(time.perf_counter() - t0)
+        load = os.getloadavg()
+        print(f"python -m cvrepair_rs.cli calibrate {flag}: wall best {min(cli):.2f} s, median {np.median(cli):.2f} s "
+              f"over {a.repeat} runs; load average {load[0]:.1f}; budget <= 5 s")
     if a.profile:
         pr = cProfile.Profile()
         pr.enable()
