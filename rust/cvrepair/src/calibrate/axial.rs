@@ -19,6 +19,7 @@ use serde::Serialize;
 use crate::axial_datum::{locate_axial_datum, AxialDatumFit, AxialDatumParams, Meridian};
 use crate::calibrate::error::{py, CalibrateError};
 use crate::calibrate::other_mount::{calibrate_other_mount, OtherMount};
+use crate::calibrate::propagate::Figures;
 use crate::calibrate::{CalibrateParams, Grid, ScanMeta};
 use crate::error::{Error, Result};
 use crate::frames::{invert_rigid, laser_to_frame, Frame, FrameChain, ProfileGrid, Reconstruction};
@@ -313,11 +314,35 @@ pub(crate) fn axial_record(
     }
 }
 
+/// Std (mm) of the cross-section plane's crossing of the rotation axis along x_S, which the gauge
+/// holds at nominal (`t_table_laser_nominal`, station 0): a cylinder shows no axial position, so a
+/// mount rotation of the cross-section laser about its in-plane axis (tolerance `tilt_prior_deg`,
+/// deg; the widened prior where the data put the tilt outside it) moves the crossing by the lever from the laser origin to the axis times that angle,
+/// unseen. The fit's tilt turns the plane about a pivot on the axis and leaves the crossing where
+/// it was. Every position along the axis that no datum measures is relative to that crossing.
+/// The slide's translation along the axis is taken as given (the nominal station positions).
+pub(crate) fn gauge_axial_std_mm(t_table_stage: &Matrix4<f64>, t_table_laser_nominal: &Matrix4<f64>, tilt_prior_deg: f64) -> f64 {
+    let t_s_l = invert_rigid(t_table_stage) * t_table_laser_nominal;
+    let lever = t_s_l[(1, 3)].hypot(t_s_l[(2, 3)]);
+    lever * tilt_prior_deg.to_radians()
+}
+
+/// Add `gauge_mm` (std, mm) in quadrature to the x_T translation std of every station's
+/// `T_table_laser` in `std` (element-wise 4x4 stds, row-major, stacked): the axis runs along x_T
+/// to within the stage's tilt.
+pub(crate) fn add_gauge_axial_std(std: &mut Figures, gauge_mm: f64) {
+    if let Some(t) = std.get_mut("T_table_laser") {
+        for k in 0..t.len() / 16 {
+            t[16 * k + 3] = t[16 * k + 3].hypot(gauge_mm);
+        }
+    }
+}
+
 /// The calibration note when a mount's axial position is not measured.
 pub(crate) fn axial_note(mount: &str, rec: &AxialPosition) -> String {
     format!(
         "{mount}: the position along the rotation axis is not measured (the standard has no axial datum in view): its std is \
-         {:.2} mm, and every position along x_P reconstructed from this mount (identify's defect centroids) is uncertain by \
+         {:.2} mm (the prior's, and the cross-section plane's own axial tolerance, held by the gauge), and every position along x_P reconstructed from this mount (identify's defect centroids) is uncertain by \
          that much; a standard with a chamfer or groove flank in its CAD measures it",
         rec.x_S_mm_std
     )

@@ -26,6 +26,8 @@ pub(crate) struct CrossSection {
     pub held: Vec<String>,
     pub free: Vec<String>,
     pub widened_note: String,
+    /// The laser-tilt prior's width the fit used (the mount's tolerance, or widened), deg.
+    pub tilt_prior_used_deg: f64,
 }
 
 /// `G = T_S'_S`: the rotation about / shift along x_S that makes the stage frame seen from the
@@ -296,7 +298,19 @@ pub(crate) fn calibrate_cross_section(grid: &Grid, radius_mm: f64, params: &Cali
             g3(tilt_prior_deg)
         )
     };
-    Ok(CrossSection { fits, stations, paper, fit, vals, std, radius_second_order_std: second, held, free, widened_note })
+    Ok(CrossSection {
+        fits,
+        stations,
+        paper,
+        fit,
+        vals,
+        std,
+        radius_second_order_std: second,
+        held,
+        free,
+        widened_note,
+        tilt_prior_used_deg: tilt_prior_deg,
+    })
 }
 
 /// Marginal covariance of the cylinder (c_y, c_z, w_y, w_z, r): the last 5 rows/columns.

@@ -688,6 +688,7 @@ pub fn calibrate(scans: &[ScanInput<'_>], radius_mm: f64, params: &CalibratePara
     let t_table_stage = util::rows4(&stack_matrix(&vals["T_table_stage"]));
     let t_table_stage_m = stack_matrix(&vals["T_table_stage"]);
     let t_stage_part0_m = stack_matrix(&vals["T_stage_part0"]);
+    let gauge_axial_mm = axial::gauge_axial_std_mm(&t_table_stage_m, &gx.poses_nominal[0], cs.tilt_prior_used_deg.max(params.tilt_prior_deg));
     let mut held = cs.held.clone();
     held.push("station 0 pose in the table frame (gauge: nominal)".into());
     let mut mounts_out = vec![(
@@ -753,8 +754,15 @@ pub fn calibrate(scans: &[ScanInput<'_>], radius_mm: f64, params: &CalibratePara
             params,
         )?;
         check_figures(&meta.mount, &om.vals, &om.std)?;
-        let (ov, os) = (&om.vals, &om.std);
+        let ov = &om.vals;
+        let mut os = om.std.clone();
         t_laser_by_scan[i] = stack_matrices(&ov["T_table_laser"]);
+        if with_datum.datum.is_none() {
+            // Without a datum the position is relative to the cross-section's plane, whose own
+            // crossing of the axis is held at nominal (the gauge); its tolerance joins the std.
+            axial::add_gauge_axial_std(&mut os, gauge_axial_mm);
+        }
+        let os = &os;
         let axial_position = axial::axial_record(
             &t_table_stage_m,
             &t_laser_by_scan[i][0],
