@@ -342,7 +342,7 @@ pub(crate) fn add_gauge_axial_std(std: &mut Figures, gauge_mm: f64) {
 pub(crate) fn axial_note(mount: &str, rec: &AxialPosition) -> String {
     format!(
         "{mount}: the position along the rotation axis is not measured (the standard has no axial datum in view): its std is \
-         {:.2} mm (the prior's, and the cross-section plane's own axial tolerance, held by the gauge), and every position along x_P reconstructed from this mount (identify's defect centroids) is uncertain by \
+         {:.2} mm, and every position along x_P reconstructed from this mount (identify's defect centroids) is uncertain by \
          that much; a standard with a chamfer or groove flank in its CAD measures it",
         rec.x_S_mm_std
     )
