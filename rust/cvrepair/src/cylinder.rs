@@ -47,6 +47,7 @@ use rayon::prelude::*;
 
 use crate::conic::Robust;
 use crate::error::{Error, Result};
+use crate::numeric::ordered_par_fold;
 
 /// Number of parameters one residual depends on: omega (3), tau_k (3), cylinder (5).
 const LOCAL: usize = 11;
@@ -332,6 +333,10 @@ impl Acc {
     }
 }
 
+/// Profiles per partial sum of the normal equations and costs ([`ordered_par_fold`]): the sums
+/// are added in a fixed order, so a calibration is the same bits on every run and thread count.
+const PROFILES_PER_SUM: usize = 16;
+
 /// Weighted cost, normal equations (full parameter space) for the current model.
 fn accumulate(
     profiles: &Profiles<'_>,
@@ -343,11 +348,11 @@ fn accumulate(
     let k = model.t_stage_laser.len();
     let st = prep(model, pivots);
     let p = profiles.p;
-    let acc = (0..profiles.m)
-        .into_par_iter()
-        .fold(
-            || Acc::new(k),
-            |mut acc, i| {
+    let acc = ordered_par_fold(
+        profiles.m,
+        PROFILES_PER_SUM,
+        || Acc::new(k),
+        |mut acc, i| {
                 let s = &st[profiles.station[i]];
                 let (stt, ct) = profiles.theta[i].sin_cos();
                 let block = &mut acc.blocks[profiles.station[i]];
@@ -375,9 +380,9 @@ fn accumulate(
                     acc.cost += w * r * r;
                 }
                 acc
-            },
-        )
-        .reduce(|| Acc::new(k), Acc::merge);
+        },
+        Acc::merge,
+    );
     let n = 3 + 3 * k + 5;
     let mut jtj = DMatrix::<f64>::zeros(n, n);
     let mut jtr = DVector::<f64>::zeros(n);
@@ -433,9 +438,11 @@ fn sandwich_parts(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]
     let p = profiles.p;
     type Blocks = Vec<(SMatrix<f64, LOCAL, LOCAL>, SMatrix<f64, LOCAL, LOCAL>)>;
     let zero = || -> Blocks { vec![(SMatrix::zeros(), SMatrix::zeros()); k] };
-    let blocks = (0..profiles.m)
-        .into_par_iter()
-        .fold(zero, |mut acc, i| {
+    let blocks = ordered_par_fold(
+        profiles.m,
+        PROFILES_PER_SUM,
+        zero,
+        |mut acc, i| {
             let s = &st[profiles.station[i]];
             let (stt, ct) = profiles.theta[i].sin_cos();
             let block = &mut acc[profiles.station[i]];
@@ -454,14 +461,15 @@ fn sandwich_parts(profiles: &Profiles<'_>, model: &CylinderModel, pivots: &[f64]
             }
             block.1 += g * g.transpose();
             acc
-        })
-        .reduce(zero, |mut a, b| {
+        },
+        |mut a: Blocks, b| {
             for (x, y) in a.iter_mut().zip(b) {
                 x.0 += y.0;
                 x.1 += y.1;
             }
             a
-        });
+        },
+    );
     let n = 3 + 3 * k + 5;
     let (mut h, mut b) = (DMatrix::<f64>::zeros(n, n), DMatrix::<f64>::zeros(n, n));
     for (s, (bh, bb)) in blocks.iter().enumerate() {
@@ -753,12 +761,13 @@ fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: 
     let st = prep(model, pivots);
     let u = centre_dir(&model.centre);
     let p = profiles.p;
-    let cost = (0..profiles.m)
-        .into_par_iter()
-        .map(|i| {
+    let cost = ordered_par_fold(
+        profiles.m,
+        PROFILES_PER_SUM,
+        || 0.0,
+        |mut c, i| {
             let s = &st[profiles.station[i]];
             let (stt, ct) = profiles.theta[i].sin_cos();
-            let mut c = 0.0;
             for j in i * p..(i + 1) * p {
                 let (x, z) = (profiles.x[j], profiles.z[j]);
                 if x.is_finite() && z.is_finite() {
@@ -767,8 +776,9 @@ fn accumulate_cost_only(profiles: &Profiles<'_>, model: &CylinderModel, pivots: 
                 }
             }
             c
-        })
-        .sum();
+        },
+        |a, b| a + b,
+    );
     ((), (), cost)
 }
 
@@ -913,6 +923,41 @@ mod tests {
         assert!((te - tt).abs() < 3.0 * tilt_sd, "tilt {} vs {} (sd {})", te.to_degrees(), tt.to_degrees(), tilt_sd.to_degrees());
         assert!((fit.rms - 0.03).abs() < 0.003, "rms {}", fit.rms);
         assert!(sd("w_y") > 0.0 && sd("w_y") < 1e-3);
+    }
+
+    /// A calibration is the same bits on any thread count: its normal equations, sandwich
+    /// covariance and costs are summed in a fixed order.
+    #[test]
+    fn the_fit_is_the_same_bits_on_any_thread_count() {
+        let stations = [40.0, 90.0];
+        let err = pose(Vector3::new(0.2, 1.0, 0.6), 0.3f64.to_radians(), Vector3::new(0.0, 0.15, -0.1));
+        let truth = CylinderModel {
+            t_stage_laser: stations.iter().map(|&s| err * nominal_cross(s)).collect(),
+            centre: [0.35, -0.45, 0.004, -0.003],
+            radius: 25.0,
+        };
+        let mut rng = Rng::new(7);
+        let (x, z, theta, station) = scan(&truth, 120, 300, 0.03, &mut rng);
+        let profiles = Profiles { x: &x, z: &z, m: theta.len(), p: 300, theta: &theta, station: &station };
+        let init = CylinderModel { t_stage_laser: stations.iter().map(|&s| nominal_cross(s)).collect(), centre: [0.0; 4], radius: 25.3 };
+        let freedom = Freedom {
+            rotation: [false, true, true],
+            translation: vec![[false, true, true]; 2],
+            centre: [true; 4],
+            radius: true,
+            prior_std: vec![],
+        };
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| fit_joint(&profiles, &init, &freedom, &JointOptions::default()).unwrap())
+        };
+        let one = on(1);
+        for threads in [2, 3, 5] {
+            let fit = on(threads);
+            assert_eq!(fit.model.centre, one.model.centre, "{threads} threads");
+            assert_eq!(fit.model.t_stage_laser, one.model.t_stage_laser, "{threads} threads");
+            assert_eq!(fit.covariance, one.covariance, "{threads} threads");
+        }
     }
 
     /// The reported std must describe the real error: over 30 seeds of a small three-station

@@ -47,6 +47,26 @@ pub(crate) fn largest_within(rise: impl Fn(f64) -> f64, cap: f64, limit: f64) ->
     lo
 }
 
+/// `fold` over the indices `0..n` in parallel with a result that does not depend on the thread
+/// count or the scheduling: fixed chunks of `chunk` indices are folded in index order on rayon's
+/// pool, and the chunks' results are merged in chunk order. A rayon `fold`/`reduce` tree
+/// follows work stealing, so float sums built with it differ in their last bits from run to run.
+pub fn ordered_par_fold<A, Z, S, M>(n: usize, chunk: usize, zero: Z, step: S, merge: M) -> A
+where
+    A: Send,
+    Z: Fn() -> A + Sync,
+    S: Fn(A, usize) -> A + Sync,
+    M: Fn(A, A) -> A,
+{
+    use rayon::prelude::*;
+    let chunk = chunk.max(1);
+    let parts: Vec<A> = (0..n.div_ceil(chunk))
+        .into_par_iter()
+        .map(|c| (c * chunk..((c + 1) * chunk).min(n)).fold(zero(), &step))
+        .collect();
+    parts.into_iter().fold(zero(), merge)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -68,5 +88,19 @@ mod tests {
         let s = largest_within(f64::sqrt, 1.0, 0.5);
         assert!((s - 0.25).abs() < 1e-15, "{s}");
         assert_eq!(largest_within(f64::sqrt, 0.1, 0.5), 0.1);
+    }
+
+    #[test]
+    fn ordered_par_fold_is_the_same_bits_on_any_thread_count() {
+        let values: Vec<f64> = (0..100_000).map(|i| ((i as f64) * 0.7).sin() * 1e3 + 1e-3 * i as f64).collect();
+        let sum = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| ordered_par_fold(values.len(), 1000, || 0.0, |a, i| a + values[i], |a, b| a + b))
+        };
+        let chunked_in_order = values.chunks(1000).map(|c| c.iter().fold(0.0, |a, v| a + v)).fold(0.0, |a, b| a + b);
+        for threads in [1, 2, 3, 7] {
+            assert_eq!(sum(threads).to_bits(), chunked_in_order.to_bits(), "{threads} threads");
+        }
+        assert_eq!(ordered_par_fold(0, 10, || 0.0, |a: f64, _| a + 1.0, |a, b| a + b), 0.0);
     }
 }
