@@ -10,7 +10,7 @@ The archive is simulated (``industrial_config`` below, the ``clay_lump`` scene) 
 * ``cvrepair identify`` via a subprocess (``python -m cvrepair_rs.cli identify``, true scanner and
   stage poses from the archive's /truth written as a calibration file), so its wall time is the
   CLI's end to end (imports, read, reconstruct, register, deviation, segmentation, all output
-  files) and its peak RSS can be read from ``wait4``;
+  files) and its peak RSS can be read from ``wait4`` (through a launcher: ``_PEAK_RSS_LAUNCHER``);
 * the Open3D script: numpy reconstruction of the same archive with the same poses, voxel-pyramid
   point-to-point ICP to a 300 k-point sampling of the CAD, then ``RaycastingScene`` signed
   distance of all points (no segmentation: Open3D has none, so the ratio favours Open3D).
@@ -174,19 +174,40 @@ def excess_figures(points: np.ndarray, dev: np.ndarray, noise: float, cell: floa
                                              float((np.sin(th_c) * m_r).sum() / V)]}
 
 
+#: Runs the command in its argv[2:] and writes its peak RSS (kB, from ``wait4``) to the file
+#: argv[1]. Linux carries the high-water RSS of the memory a process had when it called
+#: ``execve`` into the new program's ``ru_maxrss``, and ``subprocess`` starts children with
+#: ``vfork`` (the parent's memory, until the exec): a child started straight from this script
+#: reports at least this script's own peak (the Open3D run's ~970 MB after the first repeat, a
+#: 790 MB peak for ``/bin/true`` after an 800 MB array was freed). This small launcher starts
+#: from a fresh exec, so only its ~10 MB carry over into the CLI's figure.
+_PEAK_RSS_LAUNCHER = (
+    "import os, subprocess, sys\n"
+    "p = subprocess.Popen(sys.argv[2:])\n"
+    "_, st, ru = os.wait4(p.pid, 0)\n"
+    "open(sys.argv[1], 'w').write(str(ru.ru_maxrss))\n"
+    "sys.exit(os.waitstatus_to_exitcode(st))\n"
+)
+
+
 def run_cvrepair(h5: Path, calib: Path, out: Path, env: dict, profile: Path | None = None) -> dict:
-    """``cvrepair identify`` in a subprocess: wall time, peak RSS (bytes) and defects.json;
-    under cProfile (written to ``profile``) when given."""
+    """``cvrepair identify`` in a subprocess: wall time, peak RSS (bytes, of the CLI alone:
+    see ``_PEAK_RSS_LAUNCHER``) and defects.json; under cProfile (written to ``profile``) when
+    given."""
     prefix = [sys.executable] + (["-m", "cProfile", "-o", str(profile)] if profile is not None else [])
     cmd = prefix + ["-m", "cvrepair_rs.cli", "identify", str(h5), "--calibration", str(calib), "--out", str(out)]
+    out.mkdir(parents=True, exist_ok=True)
+    rss_file = out.parent / f".{out.name}.maxrss"
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc = subprocess.Popen([sys.executable, "-c", _PEAK_RSS_LAUNCHER, str(rss_file), *cmd], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    text = proc.communicate()[0].decode()
     wall = time.perf_counter() - t0
-    text = proc.stdout.read().decode()
-    if os.waitstatus_to_exitcode(status) != 0:
+    if proc.returncode != 0:
         raise SystemExit(f"cvrepair identify failed:\n{text}")
-    return {"wall": wall, "peak_rss": usage.ru_maxrss * 1024, "doc": json.loads((out / "defects.json").read_text()),
+    peak_kb = int(rss_file.read_text())
+    rss_file.unlink()
+    return {"wall": wall, "peak_rss": peak_kb * 1024, "doc": json.loads((out / "defects.json").read_text()),
             "stdout": text}
 
 
