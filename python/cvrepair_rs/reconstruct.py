@@ -114,20 +114,26 @@ class FilterParams(BaseModel):
 class Cloud:
     """A reconstructed point cloud: ``points`` (N, 3) float64 mm in ``frame``; provenance
     ``profile``, ``index`` (in the profile), ``station`` (N,) int32 and ``theta`` (N,) rad;
-    ``normals`` (N, 3) unit or None; ``scalars`` per-point (N,) arrays (e.g. deviation)."""
+    ``normals`` (N, 3) unit or None; ``scalars`` per-point (N,) arrays (e.g. deviation).
+
+    ``theta`` may be given per profile instead (``profile_theta`` (K,) rad, the archive's
+    stage angles): the per-point array is then built from ``profile`` on first use and kept.
+    A cloud that is only registered and measured (``identify``) never needs it, and it is as
+    large as a third of the points."""
 
     points: np.ndarray
     frame: str
     profile: np.ndarray
     index: np.ndarray
     station: np.ndarray
-    theta: np.ndarray
+    theta: np.ndarray | None = None
     normals: np.ndarray | None = None
     scalars: dict[str, np.ndarray] = field(default_factory=dict)
     noise: NoiseEstimate | None = None
     filter_noise_mm: float | None = None
     filter_noise_source: str = ""
     filter_floor_mm: float | None = None
+    profile_theta: np.ndarray | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -136,7 +142,8 @@ class Cloud:
         """The sub-cloud at ``keep`` (bool mask or indices), provenance and scalars included."""
         return Cloud(
             points=np.ascontiguousarray(self.points[keep]), frame=self.frame, profile=self.profile[keep],
-            index=self.index[keep], station=self.station[keep], theta=self.theta[keep],
+            index=self.index[keep], station=self.station[keep],
+            theta=None if self.__dict__.get("_theta") is None else self.theta[keep], profile_theta=self.profile_theta,
             normals=None if self.normals is None else np.ascontiguousarray(self.normals[keep]),
             scalars={k: v[keep] for k, v in self.scalars.items()},
             noise=self.noise, filter_noise_mm=self.filter_noise_mm, filter_noise_source=self.filter_noise_source,
@@ -149,6 +156,25 @@ class Cloud:
 
         write_cloud(path, self)
         return Path(path)
+
+
+def _cloud_theta(self: Cloud) -> np.ndarray:
+    """Per-point stage angle (rad): given, or ``profile_theta[profile]`` built on first use."""
+    theta = self.__dict__.get("_theta")
+    if theta is None:
+        if self.profile_theta is None:
+            raise AttributeError("Cloud.theta: neither theta nor profile_theta was given")
+        theta = self.__dict__["_theta"] = np.asarray(self.profile_theta, dtype=np.float64)[self.profile]
+    return theta
+
+
+def _set_cloud_theta(self: Cloud, value: np.ndarray | None) -> None:
+    self.__dict__["_theta"] = value
+
+
+# A property over the dataclass field: the generated __init__ (theta=...) and
+# dataclasses.replace go through it, so ``Cloud(..., theta=t)`` keeps working.
+Cloud.theta = property(_cloud_theta, _set_cloud_theta)  # type: ignore[assignment]
 
 
 def _stack(T: np.ndarray | None, default: np.ndarray, what: str) -> np.ndarray:
@@ -198,7 +224,7 @@ def reconstruct(
     station = np.ascontiguousarray(scan.station, dtype=np.int32)
     pts, prof, idx, st = _native.laser_to_frame(np.ascontiguousarray(x), np.ascontiguousarray(z), theta, station,
                                                 T_tl, T_ts, T_sp, frame, keep)
-    cloud = Cloud(points=pts, frame=frame, profile=prof, index=idx, station=st, theta=theta[prof], noise=noise)
+    cloud = Cloud(points=pts, frame=frame, profile=prof, index=idx, station=st, profile_theta=theta, noise=noise)
     if used is not None:
         cloud.filter_noise_mm, cloud.filter_noise_source, cloud.filter_floor_mm = used["noise_mm"], used["source"], used["floor_mm"]
     if scan.intensity is not None:

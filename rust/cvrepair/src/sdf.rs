@@ -287,6 +287,16 @@ fn run_distances<'a>(mesh: &'a Mesh, trust: &'a Trust, points: &'a [[f64; 3]], r
     })
 }
 
+/// The closest point of triangle `triangle` of `mesh` to `p` (mesh frame and units): for the
+/// triangle [`for_each_signed_distance`] reported for `p`, bit for bit the `closest` it reported
+/// (both are the same projection onto that triangle), so a caller may keep the triangle index
+/// (4 bytes) instead of the point (24) and recover it when needed.
+pub fn closest_on_triangle(mesh: &Mesh, triangle: u32, p: &[f64; 3]) -> [f64; 3] {
+    let q = Point3::new(p[0], p[1], p[2]);
+    let (proj, _) = mesh.trimesh.triangle(triangle).project_local_point_and_get_location(&q, false);
+    [proj.point.x, proj.point.y, proj.point.z]
+}
+
 /// Closest point on `mesh` to `p` within `max_dist`, with the unit face normal of the triangle
 /// holding it (the plane used by point-to-plane ICP against a mesh). `None` beyond `max_dist`.
 pub fn closest_point_with_normal(mesh: &Mesh, p: &Point3<f64>, max_dist: f64) -> Option<(Point3<f64>, Vector3<f64>)> {
@@ -406,6 +416,8 @@ mod tests {
             assert!((sd.distance[k] - want).abs() <= 1e-12, "point {k}: {} vs {want}", sd.distance[k]);
             let c = sd.closest[k];
             assert!((Point3::new(c[0], c[1], c[2]) - proj.point).norm() <= 1e-9, "point {k}: closest point differs");
+            // the reported triangle gives back the reported point, bit for bit (runs and lone points)
+            assert_eq!(closest_on_triangle(&mesh, sd.triangle[k], &[q[0], q[1], q[2]]), c, "point {k}");
         }
         // the sphere's inside is negative, its outside positive
         assert!(sd.distance.iter().zip(pts.chunks(3)).all(|(d, q)| {
@@ -413,6 +425,68 @@ mod tests {
             // facets sag by r (1 - cos(pi / 60)) = 0.014 mm below the sphere
             (rho - r).abs() < 0.02 || (rho < r) == (*d < 0.0)
         }));
+    }
+
+    /// A closed cylinder (radius `r`, x from 0 to `len`) of `n_lon` x `n_len` quads on its
+    /// lateral surface and fans on its ends, outward-wound.
+    fn cylinder(r: f64, len: f64, n_lon: usize, n_len: usize) -> Mesh {
+        let mut v = Vec::new();
+        for i in 0..=n_len {
+            for j in 0..n_lon {
+                let ph = 2.0 * std::f64::consts::PI * j as f64 / n_lon as f64;
+                v.push([len * i as f64 / n_len as f64, r * ph.cos(), r * ph.sin()]);
+            }
+        }
+        let (c0, c1) = (v.len() as u32, v.len() as u32 + 1);
+        v.push([0.0, 0.0, 0.0]);
+        v.push([len, 0.0, 0.0]);
+        let id = |i: usize, j: usize| (i * n_lon + j % n_lon) as u32;
+        let mut f = Vec::new();
+        for i in 0..n_len {
+            for j in 0..n_lon {
+                f.push([id(i, j), id(i, j + 1), id(i + 1, j + 1)]);
+                f.push([id(i, j), id(i + 1, j + 1), id(i + 1, j)]);
+            }
+        }
+        for j in 0..n_lon {
+            f.push([c0, id(0, j + 1), id(0, j)]);
+            f.push([c1, id(n_len, j), id(n_len, j + 1)]);
+        }
+        Mesh::new(&v, &f).unwrap()
+    }
+
+    #[test]
+    fn runs_on_a_finely_meshed_scan_surface_equal_the_unbounded_search_bit_for_bit() {
+        // A scan-like lattice (0.1 mm pitch, +-20 um about the surface) on a finely meshed
+        // cylinder (triangles of 0.01 mm^2, so both the shared-run search and the lone-point
+        // search of sparse runs are taken): every distance, sign and closest point equals the
+        // unbounded BVH projection bit for bit, and the reported triangle gives the point back.
+        let mesh = cylinder(5.0, 10.0, 400, 40);
+        assert!(mesh.is_oriented());
+        let mut pts = Vec::new();
+        let mut k = 0u64;
+        for a in 0..300 {
+            for b in 0..80 {
+                k += 1;
+                let wobble = 0.02 * (((k * 2654435761) % 1000) as f64 / 500.0 - 1.0);
+                let (ph, x) = (a as f64 * 0.1 / 5.0, 1.0 + b as f64 * 0.1);
+                let rho = 5.0 + wobble;
+                pts.push([x, rho * ph.cos(), rho * ph.sin()]);
+            }
+        }
+        let mut got = vec![None; pts.len()];
+        for_each_signed_distance(&mesh, &pts, |i, s| got[i] = Some(*s)).unwrap();
+        let tm = &mesh.trimesh;
+        for (k, q) in pts.iter().enumerate() {
+            let s = got[k].unwrap();
+            let p = Point3::new(q[0], q[1], q[2]);
+            let (proj, _) = tm.project_local_point_and_get_location(&p, false);
+            let d = (p - proj.point).norm();
+            let want = if proj.is_inside { -d } else { d };
+            assert_eq!(s.distance.to_bits(), want.to_bits(), "point {k}: {} vs {want}", s.distance);
+            assert_eq!(s.closest, [proj.point.x, proj.point.y, proj.point.z], "point {k}");
+            assert_eq!(closest_on_triangle(&mesh, s.triangle, q), s.closest, "point {k}");
+        }
     }
 
     #[test]

@@ -147,42 +147,7 @@ impl UnwrappedMap {
     /// periodic along phi, zero-padded along x (cells beyond the scanned length count as
     /// empty). `sigma_cells <= 0` returns the field unchanged.
     pub fn smooth(&self, values: &[f64], sigma_cells: f64) -> Result<Vec<f64>> {
-        let (n0, n1) = (self.grid.n_phi, self.grid.n_x);
-        if values.len() != n0 * n1 {
-            return Err(Error::input(format!("smooth: {} values for a {n0} x {n1} grid", values.len())));
-        }
-        let kernel = gauss_kernel(sigma_cells);
-        let r = kernel.len() / 2;
-        if r == 0 {
-            return Ok(values.to_vec());
-        }
-        // along phi (periodic)
-        let mut tmp = vec![0.0; n0 * n1];
-        tmp.par_chunks_mut(n1).enumerate().for_each(|(i, row)| {
-            for (k, w) in kernel.iter().enumerate() {
-                let src = (i + n0 * (r / n0 + 1) + k - r) % n0;
-                let s = &values[src * n1..(src + 1) * n1];
-                for j in 0..n1 {
-                    row[j] += w * s[j];
-                }
-            }
-        });
-        // along x (zero-padded, centred)
-        let mut out = vec![0.0; n0 * n1];
-        out.par_chunks_mut(n1).enumerate().for_each(|(i, row)| {
-            let s = &tmp[i * n1..(i + 1) * n1];
-            for (j, o) in row.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (k, w) in kernel.iter().enumerate() {
-                    let jj = j as i64 + k as i64 - r as i64;
-                    if jj >= 0 && (jj as usize) < n1 {
-                        acc += w * s[jj as usize];
-                    }
-                }
-                *o = acc;
-            }
-        });
-        Ok(out)
+        smooth_on(&self.grid, values, sigma_cells)
     }
 
     /// Height (mm) at the centre of each of `cells` (flat indices) from a least-squares plane
@@ -251,6 +216,46 @@ impl UnwrappedMap {
             })
             .collect())
     }
+}
+
+/// [`UnwrappedMap::smooth`] of a per-cell field on `grid` (no binned points needed).
+pub fn smooth_on(grid: &CylGrid, values: &[f64], sigma_cells: f64) -> Result<Vec<f64>> {
+    let (n0, n1) = (grid.n_phi, grid.n_x);
+    if values.len() != n0 * n1 {
+        return Err(Error::input(format!("smooth: {} values for a {n0} x {n1} grid", values.len())));
+    }
+    let kernel = gauss_kernel(sigma_cells);
+    let r = kernel.len() / 2;
+    if r == 0 {
+        return Ok(values.to_vec());
+    }
+    // along phi (periodic)
+    let mut tmp = vec![0.0; n0 * n1];
+    tmp.par_chunks_mut(n1).enumerate().for_each(|(i, row)| {
+        for (k, w) in kernel.iter().enumerate() {
+            let src = (i + n0 * (r / n0 + 1) + k - r) % n0;
+            let s = &values[src * n1..(src + 1) * n1];
+            for j in 0..n1 {
+                row[j] += w * s[j];
+            }
+        }
+    });
+    // along x (zero-padded, centred)
+    let mut out = vec![0.0; n0 * n1];
+    out.par_chunks_mut(n1).enumerate().for_each(|(i, row)| {
+        let s = &tmp[i * n1..(i + 1) * n1];
+        for (j, o) in row.iter_mut().enumerate() {
+            let mut acc = 0.0;
+            for (k, w) in kernel.iter().enumerate() {
+                let jj = j as i64 + k as i64 - r as i64;
+                if jj >= 0 && (jj as usize) < n1 {
+                    acc += w * s[jj as usize];
+                }
+            }
+            *o = acc;
+        }
+    });
+    Ok(out)
 }
 
 /// Normalised Gaussian taps for `sigma` (in cells), radius `ceil(3 sigma)`; `[1]` for `sigma <= 0`.

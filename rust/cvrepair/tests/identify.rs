@@ -214,3 +214,56 @@ fn too_few_points_and_mismatched_provenance_are_refused() {
     assert!(matches!(err, IdentifyError::ProvenanceMismatch { index: 49, .. }), "{err:?}");
     assert!(matches!(cvrepair::Error::from(err), cvrepair::Error::Refused(r) if r.reason == "provenance_mismatch"));
 }
+
+#[test]
+fn the_stage_segmentation_from_closest_triangles_equals_the_one_from_kept_samples() {
+    // The stage keeps only each lateral point's closest triangle through the segmentation and
+    // recomputes the unwrapped coordinates where it needs them (every sample once to bin it,
+    // then the cells around each region for the plane and peak fits). On the bump scan it must
+    // give the segmentation of the 36-byte-per-point samples: the same grid, cells, labels and
+    // member points, and figures equal up to the order of floating-point sums.
+    use cvrepair::identify::segment::{self, ClosestTriangles, LateralSamples, NOT_LATERAL};
+    let mesh = cylinder(720);
+    let params = IdentifyParams::default();
+    let s = scan(&Matrix4::identity());
+    let n = s.points.len();
+    let mut deviation = vec![0.0; n];
+    let mut kept = LateralSamples::with_capacity(n);
+    let mut triangle = vec![NOT_LATERAL; n];
+    let (mut radii, mut x_range, mut n_usable) = (Vec::new(), (f64::INFINITY, f64::NEG_INFINITY), 0);
+    cvrepair::sdf::for_each_signed_distance(&mesh, &s.points, |i, sp| {
+        deviation[i] = sp.distance;
+        if sp.sign_reliable {
+            n_usable += 1;
+            if sp.normal[0].abs() < params.lateral_normal_max {
+                kept.push(i as u32, sp.closest, sp.distance);
+                triangle[i] = sp.triangle;
+                let [_, x, r] = segment::unwrap(sp.closest);
+                radii.push(r);
+                x_range = (x_range.0.min(x), x_range.1.max(x));
+            }
+        }
+    })
+    .unwrap();
+    let spacing = 0.175;
+    let a = segment::segment_turned(&s.points, kept, n_usable, &params, spacing, Some(0.4), &[]).unwrap();
+    let src = ClosestTriangles { mesh: &mesh, points: &s.points, deviation: &deviation, triangle };
+    let b = segment::segment_samples(&s.points, &src, radii, x_range, n_usable, &params, spacing, Some(0.4), &[]).unwrap();
+    assert_eq!(a.defects.len(), 1);
+    assert_eq!(a.defects.len(), b.defects.len());
+    assert_eq!(a.defect_points, b.defect_points);
+    let (ma, mb) = (&a.deviation_map, &b.deviation_map);
+    assert_eq!((ma.grid.n_phi, ma.grid.n_x, ma.grid.x0, ma.grid.dx), (mb.grid.n_phi, mb.grid.n_x, mb.grid.x0, mb.grid.dx));
+    assert_eq!(ma.count, mb.count);
+    assert_eq!(ma.label, mb.label);
+    let close = |x: f64, y: f64| (x - y).abs() <= 1e-12 * x.abs().max(1.0);
+    for (x, y) in a.defects.iter().zip(&b.defects) {
+        assert!(close(x.volume_mm3, y.volume_mm3), "{} vs {}", x.volume_mm3, y.volume_mm3);
+        assert!(close(x.max_height_mm, y.max_height_mm), "{} vs {}", x.max_height_mm, y.max_height_mm);
+        assert!(close(x.area_mm2, y.area_mm2) && close(x.integration_area_mm2, y.integration_area_mm2));
+        assert!((0..3).all(|k| close(x.centroid_mm[k], y.centroid_mm[k]) && close(x.peak_mm[k], y.peak_mm[k])));
+        assert_eq!(x.n_points, y.n_points);
+    }
+    assert!(close(a.thresholds.map_sigma_mm, b.thresholds.map_sigma_mm));
+    assert_eq!(a.thresholds.noise_sigma_mm, b.thresholds.noise_sigma_mm);
+}

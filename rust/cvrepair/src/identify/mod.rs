@@ -14,8 +14,9 @@
 //!    `T_stage_part0 = T_stage_part0_prior inv(T_P_P')`.
 //! 3. **Signed deviation** ([`crate::sdf::for_each_signed_distance`]) of every point to the CAD
 //!    surface (positive outside: excess material), in chunks written into preallocated outputs:
-//!    the closest CAD point of a point is kept (as its unwrapped coordinates) only when it lies
-//!    on the lateral surface, the only place the segmentation looks.
+//!    of the closest CAD point only its triangle is kept (4 bytes a point), and only when it lies
+//!    on the lateral surface, the only place the segmentation looks; the segmentation recomputes
+//!    the point from it, bit for bit, where it needs it ([`segment::ClosestTriangles`]).
 //! 4. **Segmentation** ([`segment`]) on the unwrapped (phi, x) grid of cell `grid_mm` (a
 //!    full-turn [`crate::grid::CylGrid`], phi the part's azimuth about +x_P): the per-cell mean
 //!    deviation smoothed by a normalised Gaussian (periodic in phi), its robust
@@ -203,8 +204,12 @@ pub fn identify(
     });
     lap("register");
 
+    // Per point, the deviation and (4 bytes) the triangle of its closest CAD point when that
+    // point is lateral; the lateral radii for the grid's reference radius and the x range.
     let mut deviation = vec![0.0f64; n];
-    let mut lateral = segment::LateralSamples::with_capacity(n);
+    let mut triangle = vec![segment::NOT_LATERAL; n];
+    let mut radii: Vec<f64> = Vec::with_capacity(n);
+    let mut x_range = (f64::INFINITY, f64::NEG_INFINITY);
     let (mut n_usable, mut n_unreliable) = (0usize, 0usize);
     crate::sdf::for_each_signed_distance(mesh, points, |i, s| {
         deviation[i] = s.distance;
@@ -214,7 +219,10 @@ pub fn identify(
         }
         n_usable += 1;
         if s.normal[0].abs() < params.lateral_normal_max {
-            lateral.push(i as u32, s.closest, s.distance);
+            triangle[i] = s.triangle;
+            let [_, x, r] = segment::unwrap(s.closest);
+            radii.push(r);
+            x_range = (x_range.0.min(x), x_range.1.max(x));
         }
     })?;
 
@@ -235,7 +243,10 @@ pub fn identify(
     let spacing = reg.spacing;
     let cell = params.grid_mm.unwrap_or_else(|| sampling::grid_cell_from_sampling(spacing, &steps));
     let edge_samples = edges::sample_segments(&cad.sharp_edges, cell / 2.0);
-    let seg = segment::segment_turned(points, lateral, n_usable, params, spacing, Some(cell), &edge_samples)?;
+    let points: &[[f64; 3]] = points;
+    let lateral = segment::ClosestTriangles { mesh, points, deviation: &deviation, triangle };
+    let seg = segment::segment_samples(points, &lateral, radii, x_range, n_usable, params, spacing, Some(cell), &edge_samples)?;
+    drop(lateral);
     let mut suppressed = seg.suppressed;
     segment::refuse_non_finite_figures(&seg.defects, &mut suppressed, &cad.name)?;
 

@@ -14,7 +14,7 @@ use super::sampling::median;
 use super::IdentifyError;
 use crate::knn::KdTree;
 use crate::grid::CylGrid;
-use crate::segment::{components, dilate, UnwrappedMap};
+use crate::segment::{components, dilate, smooth_on, UnwrappedMap};
 
 /// The points of a cloud that lie on the lateral surface of the turned CAD part, by their
 /// closest CAD point: `index` into the cloud, that point's azimuth `phi` (rad, `[0, 2 pi)`),
@@ -48,10 +48,11 @@ impl LateralSamples {
     /// Add cloud point `index` with deviation `dev` (mm) whose closest CAD point is `closest`
     /// (part frame, mm).
     pub fn push(&mut self, index: u32, closest: [f64; 3], dev: f64) {
+        let [phi, x, r] = unwrap(closest);
         self.index.push(index);
-        self.phi.push(closest[2].atan2(closest[1]).rem_euclid(2.0 * PI));
-        self.x.push(closest[0]);
-        self.r.push(closest[1].hypot(closest[2]));
+        self.phi.push(phi);
+        self.x.push(x);
+        self.r.push(r);
         self.dev.push(dev);
     }
 
@@ -63,6 +64,76 @@ impl LateralSamples {
     /// Whether there is none.
     pub fn is_empty(&self) -> bool {
         self.index.is_empty()
+    }
+}
+
+/// `(phi, x, r)` of a closest CAD point (part frame, mm): azimuth about +x_P in `[0, 2 pi)`
+/// rad, axial position and distance from the axis, mm.
+#[inline]
+pub fn unwrap(closest: [f64; 3]) -> [f64; 3] {
+    [closest[2].atan2(closest[1]).rem_euclid(2.0 * PI), closest[0], closest[1].hypot(closest[2])]
+}
+
+/// Where [`segment_samples`] reads the lateral samples: slots `0..slots()`, each holding one
+/// sample (a cloud point on the lateral surface) or none. Read in parallel, several times.
+pub trait LateralSource: Sync {
+    /// Number of slots.
+    fn slots(&self) -> usize;
+    /// The cloud index of the sample in slot `k`; `None` for an empty slot.
+    fn index(&self, k: usize) -> Option<u32>;
+    /// `(phi, x, r)` ([`unwrap`]) of the closest CAD point of the sample in slot `k` (a full slot).
+    fn unwrapped(&self, k: usize) -> [f64; 3];
+    /// Signed deviation (mm) of the sample in slot `k` (a full slot).
+    fn dev(&self, k: usize) -> f64;
+}
+
+impl LateralSource for LateralSamples {
+    fn slots(&self) -> usize {
+        self.index.len()
+    }
+    fn index(&self, k: usize) -> Option<u32> {
+        Some(self.index[k])
+    }
+    fn unwrapped(&self, k: usize) -> [f64; 3] {
+        [self.phi[k], self.x[k], self.r[k]]
+    }
+    fn dev(&self, k: usize) -> f64 {
+        self.dev[k]
+    }
+}
+
+/// The stage's lateral samples, 4 bytes per cloud point: slot `i` is cloud point `i`, holding
+/// the triangle of its closest CAD point when that point is on the lateral surface (and its sign
+/// reliable), [`NOT_LATERAL`] otherwise. The closest point is recomputed from its triangle when
+/// needed, bit for bit what the signed distance found ([`crate::sdf::closest_on_triangle`]),
+/// instead of keeping 36 bytes per point through the segmentation.
+#[derive(Debug)]
+pub struct ClosestTriangles<'a> {
+    /// The CAD mesh (part frame P, mm).
+    pub mesh: &'a crate::mesh::Mesh,
+    /// The registered cloud (P, mm).
+    pub points: &'a [[f64; 3]],
+    /// Signed deviation of every point, mm.
+    pub deviation: &'a [f64],
+    /// Per point: the triangle holding its closest CAD point, or [`NOT_LATERAL`].
+    pub triangle: Vec<u32>,
+}
+
+/// The [`ClosestTriangles`] slot of a point that is not a lateral sample.
+pub const NOT_LATERAL: u32 = u32::MAX;
+
+impl LateralSource for ClosestTriangles<'_> {
+    fn slots(&self) -> usize {
+        self.triangle.len()
+    }
+    fn index(&self, k: usize) -> Option<u32> {
+        (self.triangle[k] != NOT_LATERAL).then_some(k as u32)
+    }
+    fn unwrapped(&self, k: usize) -> [f64; 3] {
+        unwrap(crate::sdf::closest_on_triangle(self.mesh, self.triangle[k], &self.points[k]))
+    }
+    fn dev(&self, k: usize) -> f64 {
+        self.deviation[k]
     }
 }
 
@@ -85,42 +156,126 @@ pub fn segment_turned(
     cell_mm: Option<f64>,
     sharp_edges: &[[f64; 3]],
 ) -> Result<Segmentation, IdentifyError> {
-    let n_lat = lateral.len();
+    let n = lateral.len();
+    if lateral.phi.len() != n || lateral.x.len() != n || lateral.r.len() != n || lateral.dev.len() != n {
+        return Err(crate::Error::input(format!(
+            "unwrapped map: phi has {} values, x {}, dev {}, r {}; expected one of each per point",
+            lateral.phi.len(),
+            lateral.x.len(),
+            lateral.dev.len(),
+            lateral.r.len()
+        ))
+        .into());
+    }
+    if n >= MIN_LATERAL_POINTS {
+        for (name, v) in [("phi", &lateral.phi[..]), ("x", &lateral.x[..]), ("dev", &lateral.dev[..]), ("r", &lateral.r[..])] {
+            crate::error::ensure_finite(v, name)?;
+        }
+        if let Some(k) = lateral.phi.iter().position(|t| !(*t >= 0.0 && *t <= 2.0 * PI)) {
+            return Err(crate::Error::input(format!("unwrapped map: phi[{k}] = {} rad; expected 0 <= phi < 2 pi", lateral.phi[k])).into());
+        }
+    }
+    let x_range = lateral.x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let radii = lateral.r.clone();
+    segment_samples(points, &lateral, radii, x_range, n_usable, params, spacing, cell_mm, sharp_edges)
+}
+
+/// [`segment_turned`] on lateral samples read from `src`, with their radii `radii` (any order,
+/// consumed by the median) and the `(min, max)` of their `x` given: the stage keeps 4 bytes per
+/// point through the segmentation ([`ClosestTriangles`]) and recomputes a sample's unwrapped
+/// coordinates where they are needed: once to bin every sample, then only in the few cells
+/// around each candidate region. The figures equal [`segment_turned`]'s on the same samples up
+/// to the order of floating-point sums (samples are binned in slot order).
+#[allow(clippy::too_many_arguments)]
+pub fn segment_samples<S: LateralSource>(
+    points: &[[f64; 3]],
+    src: &S,
+    mut radii: Vec<f64>,
+    x_range: (f64, f64),
+    n_usable: usize,
+    params: &IdentifyParams,
+    spacing: f64,
+    cell_mm: Option<f64>,
+    sharp_edges: &[[f64; 3]],
+) -> Result<Segmentation, IdentifyError> {
+    let slots = src.slots();
+    let n_lat = radii.len();
     if n_lat < MIN_LATERAL_POINTS {
         return Err(IdentifyError::TooFewLateralPoints { n_lateral: n_lat, min_points: MIN_LATERAL_POINTS, lateral_normal_max: params.lateral_normal_max });
     }
-    if let Some(&bad) = lateral.index.iter().find(|&&i| i as usize >= points.len()) {
+    if let Some(bad) = (0..slots).into_par_iter().filter_map(|k| src.index(k)).find_any(|&i| i as usize >= points.len()) {
         return Err(crate::Error::input(format!("lateral sample index {bad} outside the {} points", points.len())).into());
     }
+    if n_lat > u32::MAX as usize || slots > u32::MAX as usize {
+        return Err(crate::Error::input(format!("unwrapped map: {n_lat} points; at most 2^32")).into());
+    }
     let cell = params.grid_mm.or(cell_mm).unwrap_or(2.0 * spacing);
-    let r_ref = median(&mut lateral.r.clone());
+    let r_ref = median(&mut radii);
+    drop(radii);
     let n_phi = ((2.0 * PI * r_ref / cell).ceil() as usize).max(8);
     let dphi = 2.0 * PI / n_phi as f64;
-    let (x0, x1) = lateral.x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let (x0, x1) = x_range;
     let n_x = (((x1 - x0) / cell).ceil() as usize).max(1);
     let dx = if x1 > x0 { (x1 - x0) / n_x as f64 } else { cell };
     let grid = CylGrid::full_turn_cells(n_phi, x0, dx, n_x);
+    if grid.len() > u32::MAX as usize {
+        return Err(crate::Error::input(format!("unwrapped map: {} cells; at most 2^32", grid.len())).into());
+    }
     let phi_c: Vec<f64> = (0..n_phi).map(|j| grid.phi(j)).collect();
     let x_c: Vec<f64> = (0..n_x).map(|i| grid.x(i)).collect();
     let sigma_pt = match params.noise_mm {
         Some(v) => v,
         None => {
-            let mut d = lateral.dev.clone();
+            let mut d: Vec<f64> = (0..slots).into_par_iter().filter(|&k| src.index(k).is_some()).map(|k| src.dev(k)).collect();
             let m = median(&mut d);
             d.par_iter_mut().for_each(|v| *v = (*v - m).abs());
             1.4826 * median(&mut d)
         }
     };
-    let LateralSamples { index: idx_lat, phi, x, r, dev } = lateral;
-    let umap = UnwrappedMap::from_parts(grid, phi, x, dev, &r)?;
-    drop(r);
+    // Every sample's cell (NO_CELL for an empty slot), then the per-cell sums in slot order.
+    const NO_CELL: u32 = u32::MAX;
     let nc = grid.len();
-    let count = &umap.count;
+    let (point_cell, radius_of): (Vec<u32>, Vec<f64>) = (0..slots)
+        .into_par_iter()
+        .map(|k| match src.index(k) {
+            Some(_) => {
+                let [phi, x, r] = src.unwrapped(k);
+                (grid.cell_containing(phi, x) as u32, r)
+            }
+            None => (NO_CELL, 0.0),
+        })
+        .unzip();
+    let mut count_v = vec![0.0; nc];
+    let mut sum_dev = vec![0.0; nc];
+    let mut sum_r = vec![0.0; nc];
+    for (k, (&c, &r)) in point_cell.iter().zip(&radius_of).enumerate() {
+        if c != NO_CELL {
+            let c = c as usize;
+            count_v[c] += 1.0;
+            sum_dev[c] += src.dev(k);
+            sum_r[c] += r;
+        }
+    }
+    drop(radius_of);
+    // The samples of the cells in `mask`, binned on the grid (their raw coordinates for the
+    // local plane fits and the peak fit).
+    let local_map = |mask: &[bool]| -> crate::Result<UnwrappedMap> {
+        let keep: Vec<usize> = (0..slots).into_par_iter().filter(|&k| point_cell[k] != NO_CELL && mask[point_cell[k] as usize]).collect();
+        let u: Vec<[f64; 3]> = keep.par_iter().map(|&k| src.unwrapped(k)).collect();
+        let dev: Vec<f64> = keep.iter().map(|&k| src.dev(k)).collect();
+        let r: Vec<f64> = u.iter().map(|v| v[2]).collect();
+        UnwrappedMap::from_parts(grid, u.iter().map(|v| v[0]).collect(), u.iter().map(|v| v[1]).collect(), dev, &r)
+    };
+    let sample_index = |k: usize| src.index(k).unwrap_or(0);
+    let nc = grid.len();
+    let count = &count_v;
     let has: Vec<bool> = count.iter().map(|c| *c > 0.0).collect();
-    let mean_dev: Vec<f64> = (0..nc).map(|c| if has[c] { umap.sum_dev[c] / count[c] } else { f64::NAN }).collect();
-    let radius: Vec<f64> = (0..nc).map(|c| if has[c] { umap.sum_r[c] / count[c] } else { r_ref }).collect();
-    let wsum = umap.smooth(count, params.smoothing_cells)?;
-    let mut smoothed = umap.smooth(&umap.sum_dev, params.smoothing_cells)?;
+    let mean_dev: Vec<f64> = (0..nc).map(|c| if has[c] { sum_dev[c] / count[c] } else { f64::NAN }).collect();
+    let radius: Vec<f64> = (0..nc).map(|c| if has[c] { sum_r[c] / count[c] } else { r_ref }).collect();
+    drop(sum_r);
+    let wsum = smooth_on(&grid, count, params.smoothing_cells)?;
+    let mut smoothed = smooth_on(&grid, &sum_dev, params.smoothing_cells)?;
+    drop(sum_dev);
     let covered_floor = 0.05 * median(&mut (0..nc).filter(|&c| has[c]).map(|c| wsum[c]).collect::<Vec<f64>>());
     let covered: Vec<bool> = wsum.iter().map(|w| *w > covered_floor).collect();
     smoothed.par_iter_mut().zip(wsum.par_iter()).zip(covered.par_iter()).for_each(|((s, &w), &cov)| {
@@ -164,16 +319,15 @@ pub fn segment_turned(
     };
     let margin = params.sharp_edge_margin_mm.unwrap_or(3.0 * cell);
     let edge_tree = if sharp_edges.is_empty() { None } else { Some(KdTree::new(sharp_edges)?) };
-    let point_cell = &umap.cell;
     let near_edge_fraction = |core: &[bool]| -> f64 {
         // Only the core points of candidate regions are looked up: querying every lateral point
         // would cost more than the rest of the segmentation together.
         let Some(tree) = &edge_tree else { return 0.0 };
         let (n, near) = point_cell
             .par_iter()
-            .zip(idx_lat.par_iter())
-            .filter(|(c, _)| core[**c as usize])
-            .map(|(_, &i)| (1usize, !tree.within(&points[i as usize], margin).is_empty() as usize))
+            .enumerate()
+            .filter(|(_, c)| **c != NO_CELL && core[**c as usize])
+            .map(|(k, _)| (1usize, !tree.within(&points[sample_index(k) as usize], margin).is_empty() as usize))
             .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         if n == 0 {
             0.0
@@ -206,9 +360,9 @@ pub fn segment_turned(
             let pts_idx: Vec<u32> = {
                 let mut v: Vec<u32> = point_cell
                     .par_iter()
-                    .zip(idx_lat.par_iter())
-                    .filter(|(c, _)| region[**c as usize])
-                    .map(|(_, &i)| i)
+                    .enumerate()
+                    .filter(|(_, c)| **c != NO_CELL && region[**c as usize])
+                    .map(|(k, _)| sample_index(k))
                     .collect();
                 v.par_sort_unstable();
                 v
@@ -216,7 +370,47 @@ pub fn segment_turned(
             let fallback = |c: usize| if has[c] { mean_dev[c] } else { smoothed[c] };
             let fit: Vec<usize> = cells.iter().copied().filter(|&c| !no_plane(c)).collect();
             let fit_fb: Vec<f64> = fit.iter().map(|&c| fallback(c)).collect();
-            let fit_h = umap.plane_heights(&fit, r_ref, &fit_fb)?;
+            let k_peak = cells.iter().copied().fold(None::<usize>, |best, c| match best {
+                Some(b) if sign * smoothed[b] >= sign * smoothed[c] => Some(b),
+                _ => Some(c),
+            });
+            let k_peak = k_peak.unwrap_or(cells[0]);
+            // The quadratic must see the cap of the defect only, not its flanks: the fit radius
+            // is capped at 0.4 of the footprint's equivalent radius, but never below one grid
+            // cell: a smaller disc around a cell centre can hold no sample at all.
+            let fit_r = params.peak_fit_radius_mm.min(0.4 * (core_area / PI).sqrt()).max(cell);
+            // The raw samples the plane fits (the 3 x 3 neighbourhood of each region cell) and
+            // the peak fit (the disc of fit_r about the peak cell's centre) can see.
+            let local = {
+                let mut mask = vec![false; nc];
+                for &c in &cells {
+                    let (i, j) = (c / n_x, c % n_x);
+                    for di in [n_phi - 1, 0, 1] {
+                        for dj in [-1i64, 0, 1] {
+                            let b = j as i64 + dj;
+                            if b >= 0 && b < n_x as i64 {
+                                mask[((i + di) % n_phi) * n_x + b as usize] = true;
+                            }
+                        }
+                    }
+                }
+                let band = fit_r * (1.0 + 1e-9);
+                let r_pk = radius[k_peak];
+                let rows = if r_pk > 0.0 { ((band / (r_pk * dphi)).ceil() as usize + 1).min(n_phi) } else { n_phi };
+                let cols = (band / dx).ceil() as i64 + 1;
+                let (pi_, pj) = (k_peak / n_x, k_peak % n_x);
+                for di in 0..=2 * rows {
+                    let a = (pi_ + n_phi * (rows / n_phi + 1) + di - rows) % n_phi;
+                    for dj in -cols..=cols {
+                        let b = pj as i64 + dj;
+                        if b >= 0 && b < n_x as i64 {
+                            mask[a * n_x + b as usize] = true;
+                        }
+                    }
+                }
+                local_map(&mask)?
+            };
+            let fit_h = local.plane_heights(&fit, r_ref, &fit_fb)?;
             let mut h_cell: Vec<f64> = cells.iter().map(|&c| fallback(c)).collect();
             {
                 let mut k = 0;
@@ -245,17 +439,9 @@ pub fn segment_turned(
                 continue;
             }
             let centroid = [mx / vol, my / vol, mz / vol];
-            let k_peak = cells.iter().copied().fold(None::<usize>, |best, c| match best {
-                Some(b) if sign * smoothed[b] >= sign * smoothed[c] => Some(b),
-                _ => Some(c),
-            });
-            let k_peak = k_peak.unwrap_or(cells[0]);
             let pk = (phi_c[k_peak / n_x], x_c[k_peak % n_x]);
-            // The quadratic must see the cap of the defect only, not its flanks: the fit radius
-            // is capped at 0.4 of the footprint's equivalent radius, but never below one grid
-            // cell: a smaller disc around a cell centre can hold no sample at all.
-            let fit_r = params.peak_fit_radius_mm.min(0.4 * (core_area / PI).sqrt()).max(cell);
-            let height = peak_height(umap.phi(), umap.x(), umap.dev(), radius[k_peak], pk, fit_r, sign);
+            let height = peak_height(local.phi(), local.x(), local.dev(), radius[k_peak], pk, fit_r, sign);
+            drop(local);
             let frac_edge = near_edge_fraction(&core);
             if frac_edge >= 0.5 && height < params.false_feature_max_height_mm {
                 suppressed.push(Suppressed {
@@ -356,7 +542,7 @@ pub fn segment_turned(
     };
     let deviation_map = DeviationMap {
         grid,
-        count: umap.count.iter().map(|c| *c as i32).collect(),
+        count: count_v.iter().map(|c| *c as i32).collect(),
         deviation_mm: mean_dev,
         smoothed_mm: smoothed,
         radius_mm: radius,
