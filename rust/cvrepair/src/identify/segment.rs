@@ -342,6 +342,42 @@ pub fn segment_samples<S: LateralSource>(
     let mut suppressed: Vec<Suppressed> = Vec::new();
     let mut worst_fallback: f64 = 0.0;
     let cell_area = dphi * dx;
+    // The raw samples the plane fits (3 x 3 neighbourhood of each cell of a dilated region) and
+    // the peak fits (a disc of at most max(peak_fit_radius_mm, cell) about a region cell) can
+    // see, for every seeded region of either sign: one box of rows x columns per region,
+    // widened by the dilation, one ring and the largest peak disc (rows at the smallest cell
+    // radius). Binned once, so the segmentation holds no per-sample coordinates elsewhere.
+    let local = {
+        let fit_r_max = params.peak_fit_radius_mm.max(cell) * (1.0 + 1e-9);
+        let r_min = radius.iter().cloned().fold(f64::INFINITY, f64::min);
+        let ring = params.dilate_cells + 1;
+        let ext_rows = if r_min > 0.0 { (fit_r_max / (r_min * dphi)).ceil() as usize + 1 + ring } else { n_phi };
+        let ext_cols = (fit_r_max / dx).ceil() as usize + 1 + ring;
+        let mut mask = vec![false; nc];
+        for sign in [1.0f64, -1.0] {
+            let grow: Vec<bool> = smoothed.iter().map(|s| sign * s > grow_t).collect();
+            for comp in components(&grow, n_phi, n_x)? {
+                if !comp.iter().any(|&c| sign * smoothed[c] > seed_t) {
+                    continue;
+                }
+                let mut rows = vec![false; n_phi];
+                let (mut j0, mut j1) = (usize::MAX, 0usize);
+                for &c in &comp {
+                    let (i, j) = (c / n_x, c % n_x);
+                    j0 = j0.min(j);
+                    j1 = j1.max(j);
+                    for d in 0..=2 * ext_rows.min(n_phi) {
+                        rows[(i + n_phi * (ext_rows / n_phi + 1) + d - ext_rows.min(n_phi)) % n_phi] = true;
+                    }
+                }
+                let (j0, j1) = (j0.saturating_sub(ext_cols), (j1 + ext_cols).min(n_x - 1));
+                for (i, _) in rows.iter().enumerate().filter(|(_, r)| **r) {
+                    mask[i * n_x + j0..=i * n_x + j1].iter_mut().for_each(|m| *m = true);
+                }
+            }
+        }
+        local_map(&mask)?
+    };
     for (kind, sign) in [("excess", 1.0f64), ("missing", -1.0f64)] {
         let grow: Vec<bool> = smoothed.iter().map(|s| sign * s > grow_t).collect();
         let opposite: Vec<bool> = smoothed.iter().map(|s| -sign * s > grow_t).collect();
@@ -381,35 +417,6 @@ pub fn segment_samples<S: LateralSource>(
             let fit_r = params.peak_fit_radius_mm.min(0.4 * (core_area / PI).sqrt()).max(cell);
             // The raw samples the plane fits (the 3 x 3 neighbourhood of each region cell) and
             // the peak fit (the disc of fit_r about the peak cell's centre) can see.
-            let local = {
-                let mut mask = vec![false; nc];
-                for &c in &cells {
-                    let (i, j) = (c / n_x, c % n_x);
-                    for di in [n_phi - 1, 0, 1] {
-                        for dj in [-1i64, 0, 1] {
-                            let b = j as i64 + dj;
-                            if b >= 0 && b < n_x as i64 {
-                                mask[((i + di) % n_phi) * n_x + b as usize] = true;
-                            }
-                        }
-                    }
-                }
-                let band = fit_r * (1.0 + 1e-9);
-                let r_pk = radius[k_peak];
-                let rows = if r_pk > 0.0 { ((band / (r_pk * dphi)).ceil() as usize + 1).min(n_phi) } else { n_phi };
-                let cols = (band / dx).ceil() as i64 + 1;
-                let (pi_, pj) = (k_peak / n_x, k_peak % n_x);
-                for di in 0..=2 * rows {
-                    let a = (pi_ + n_phi * (rows / n_phi + 1) + di - rows) % n_phi;
-                    for dj in -cols..=cols {
-                        let b = pj as i64 + dj;
-                        if b >= 0 && b < n_x as i64 {
-                            mask[a * n_x + b as usize] = true;
-                        }
-                    }
-                }
-                local_map(&mask)?
-            };
             let fit_h = local.plane_heights(&fit, r_ref, &fit_fb)?;
             let mut h_cell: Vec<f64> = cells.iter().map(|&c| fallback(c)).collect();
             {
@@ -441,7 +448,6 @@ pub fn segment_samples<S: LateralSource>(
             let centroid = [mx / vol, my / vol, mz / vol];
             let pk = (phi_c[k_peak / n_x], x_c[k_peak % n_x]);
             let height = peak_height(local.phi(), local.x(), local.dev(), radius[k_peak], pk, fit_r, sign);
-            drop(local);
             let frac_edge = near_edge_fraction(&core);
             if frac_edge >= 0.5 && height < params.false_feature_max_height_mm {
                 suppressed.push(Suppressed {
