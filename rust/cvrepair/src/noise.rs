@@ -107,6 +107,11 @@ pub const K_TRIM: f64 = 3.0;
 /// thresholds; the final round uses every profile).
 const SAMPLE_POINTS: usize = 400_000;
 
+/// Blocks of profiles the estimate is accumulated in (one rayon task each, merged in order):
+/// enough to keep 2-16 cores busy, and fixed so that the estimate does not depend on the core
+/// count.
+const NOISE_BLOCKS: usize = 64;
+
 /// Fewest usable windows for an estimate: the trimmed standard deviation of `n` windows has a
 /// relative standard error of about `0.9 / sqrt(n)` (overlapping windows are correlated), so
 /// 200 windows give about 6 %.
@@ -509,9 +514,9 @@ where
             "the scan has no points; the noise cannot be measured",
         ));
     }
-    // blocks of profiles, one accumulator each, merged in block order
-    let threads = rayon::current_num_threads().max(1);
-    let rows = m.div_ceil(8 * threads).max(1);
+    // blocks of profiles, one accumulator each, merged in block order; the blocks do not depend
+    // on the thread count, so neither do the float sums (the same scan, the same estimate)
+    let rows = m.div_ceil(NOISE_BLOCKS).max(1);
     let blocks: Vec<(usize, usize)> = (0..m)
         .step_by(rows)
         .map(|s| (s, (s + rows).min(m)))

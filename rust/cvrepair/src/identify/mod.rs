@@ -230,11 +230,20 @@ pub fn identify(
     if !icp_settings.icp.per_point_distances {
         // ICP measured rmse / fitness on its sample only; every point's distance to the surface
         // is |deviation|, so the figures over all points (same definitions) come for free here.
-        let (inl, sq) = deviation
-            .par_iter()
-            .filter(|d| d.abs() <= reg.final_max_distance)
-            .map(|d| (1usize, d * d))
-            .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        let (inl, sq) = crate::numeric::ordered_par_fold(
+            deviation.len(),
+            1 << 16,
+            || (0usize, 0.0),
+            |(n, s), i| {
+                let d = deviation[i];
+                if d.abs() <= reg.final_max_distance {
+                    (n + 1, s + d * d)
+                } else {
+                    (n, s)
+                }
+            },
+            |a, b| (a.0 + b.0, a.1 + b.1),
+        );
         fitness = inl as f64 / n as f64;
         rmse = if inl > 0 { (sq / inl as f64).sqrt() } else { 0.0 };
     }
