@@ -200,10 +200,8 @@ pub fn for_each_signed_distance(mesh: &Mesh, points: &[[f64; 3]], mut visit: imp
 const SPARSE_RUN_CANDIDATES: usize = 256;
 
 /// The closest surface points of one Morton run of queries (indices into `points`), in order.
-fn run_distances<'a>(mesh: &'a Mesh, trust: &'a Trust, points: &'a [[f64; 3]], run: &'a [usize]) -> impl Iterator<Item = SurfacePoint> + 'a {
+fn run_distances(mesh: &Mesh, trust: &Trust, points: &[[f64; 3]], run: &[usize]) -> Vec<SurfacePoint> {
     let tm = &mesh.trimesh;
-    let have_pseudo = tm.pseudo_normals_if_oriented().is_some();
-    let pseudo = tm.pseudo_normals_if_oriented();
     let pts: Vec<Point3<f64>> = run.iter().map(|&i| Point3::new(points[i][0], points[i][1], points[i][2])).collect();
     let c = Point3::from(pts.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / pts.len() as f64);
     let radius = pts.iter().map(|p| (p - c).norm()).fold(0.0, f64::max);
@@ -212,21 +210,29 @@ fn run_distances<'a>(mesh: &'a Mesh, trust: &'a Trust, points: &'a [[f64; 3]], r
     let reach = reach * (1.0 + 1e-9) + 1e-12 * (1.0 + c.coords.norm());
     let half = Vector3::repeat(reach);
     let cube = parry3d_f64::bounding_volume::Aabb::new(c - half, c + half);
-    let mut cands: Vec<(f64, u32)> = tm
-        .bvh()
-        .intersect_aabb(&cube)
-        .take(SPARSE_RUN_CANDIDATES + 1)
-        .map(|t| (tm.triangle(t).local_aabb().distance_to_local_point(&c, true), t))
-        .collect();
+    let ids: Vec<u32> = tm.bvh().intersect_aabb(&cube).take(SPARSE_RUN_CANDIDATES + 1).collect();
+    let mut out = Vec::with_capacity(pts.len());
     // A sparse run (a scan a few mm between points, a finely meshed CAD) has so many candidates
     // that each point would scan most of them: one BVH query per point is then far cheaper (36 k
     // rescan points on a 112 k-triangle CAD: 0.3 s against 9 s) and gives the same exact closest
-    // point (the `None` branch below).
-    if cands.len() > SPARSE_RUN_CANDIDATES {
-        cands.clear();
+    // point. Each query is bounded by the distance to a surface point already known near it (the
+    // centroid's closest point, the previous point's), which prunes most of the BVH.
+    if ids.len() > SPARSE_RUN_CANDIDATES {
+        let mut previous: Option<[f64; 3]> = None;
+        for p in &pts {
+            let mut upper = (p - pc.point).norm();
+            if let Some(q) = previous {
+                upper = upper.min((p - Point3::from(q)).norm());
+            }
+            let s = lone_surface_point(mesh, trust, p, upper);
+            previous = Some(s.closest);
+            out.push(s);
+        }
+        return out;
     }
+    let mut cands: Vec<(f64, u32)> = ids.iter().map(|&t| (tm.triangle(t).local_aabb().distance_to_local_point(&c, true), t)).collect();
     cands.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    pts.into_iter().map(move |p| {
+    out.extend(pts.iter().map(|&p| {
         let dpc = (p - c).norm();
         let mut best: Option<(f64, u32, parry3d_f64::query::PointProjection, TrianglePointLocation)> = None;
         for &(lb, t) in &cands {
@@ -241,50 +247,73 @@ fn run_distances<'a>(mesh: &'a Mesh, trust: &'a Trust, points: &'a [[f64; 3]], r
                 best = Some((d, t, proj, loc));
             }
         }
-        let (proj, (tri_id, loc)) = match best {
-            Some((_, t, mut proj, loc)) => {
-                // the inside test of parry's mesh projection: pseudo-normal of the feature
-                if let Some(pn) = pseudo {
-                    let n = match loc {
-                        TrianglePointLocation::OnFace(..) | TrianglePointLocation::OnSolid => Some(tm.triangle(t).scaled_normal()),
-                        TrianglePointLocation::OnEdge(i, _) => pn.edges_pseudo_normal.get(t as usize).map(|e| e[i as usize]),
-                        TrianglePointLocation::OnVertex(i) => {
-                            pn.vertices_pseudo_normal.get(tm.indices()[t as usize][i as usize] as usize).copied()
-                        }
-                    };
-                    if let Some(n) = n {
-                        proj.is_inside = (p - proj.point).dot(&n) <= 0.0;
-                    }
-                }
-                (proj, (t, loc))
-            }
-            None => tm.project_local_point_and_get_location(&p, false),
+        // The run's cube always holds a triangle (the centroid's closest one); the guard keeps a
+        // numerically empty cube from ever panicking.
+        let Some((_, t, mut proj, loc)) = best else {
+            return lone_surface_point(mesh, trust, &p, (p - pc.point).norm());
         };
-        let tri = tm.indices()[tri_id as usize];
-        let diff: Vector3<f64> = p - proj.point;
-        let dist = diff.norm();
-        let face_n = tm.triangle(tri_id).normal().map(|n| n.into_inner()).unwrap_or_else(Vector3::z);
-        let inside = if have_pseudo { proj.is_inside } else { diff.dot(&face_n) < 0.0 };
-        // The surface normal at c: the unit direction to p when p is off the surface (it lies
-        // in the normal cone at c), oriented outward; the face normal when p is on the surface.
-        let normal = if dist > 1e-12 * (1.0 + p.coords.norm()) {
-            let d = diff / dist;
-            if inside {
-                -d
-            } else {
-                d
+        // the inside test of parry's mesh projection: pseudo-normal of the feature
+        if let Some(pn) = tm.pseudo_normals_if_oriented() {
+            let n = match loc {
+                TrianglePointLocation::OnFace(..) | TrianglePointLocation::OnSolid => Some(tm.triangle(t).scaled_normal()),
+                TrianglePointLocation::OnEdge(i, _) => pn.edges_pseudo_normal.get(t as usize).map(|e| e[i as usize]),
+                TrianglePointLocation::OnVertex(i) => pn.vertices_pseudo_normal.get(tm.indices()[t as usize][i as usize] as usize).copied(),
+            };
+            if let Some(n) = n {
+                proj.is_inside = (p - proj.point).dot(&n) <= 0.0;
             }
-        } else {
-            face_n
-        };
-        SurfacePoint {
-            distance: if inside { -dist } else { dist },
-            closest: [proj.point.x, proj.point.y, proj.point.z],
-            normal: [normal.x, normal.y, normal.z],
-            triangle: tri_id,
-            sign_reliable: trust.reliable(tri, &loc, have_pseudo),
         }
-    })
+        surface_point(mesh, trust, &p, proj, t, loc)
+    }));
+    out
+}
+
+/// The closest surface point of `p` searched on its own in the whole mesh, `upper` an upper
+/// bound of its distance to the mesh (the distance to any point of the surface).
+///
+/// parry's BVH search visits nodes depth first, nearer child first, and prunes a node whose box
+/// is not strictly nearer than the best so far; starting that best at `upper` (widened, so the
+/// closest triangle itself is never pruned) only prunes nodes that cannot hold the closest
+/// triangle or one tied with it, so it returns the triangle the unbounded search returns, bit
+/// for bit (tested). Should the bound fail to hold, the unbounded search is run.
+fn lone_surface_point(mesh: &Mesh, trust: &Trust, p: &Point3<f64>, upper: f64) -> SurfacePoint {
+    let tm = &mesh.trimesh;
+    let max_dist = upper * (1.0 + 1e-9) + 1e-9 * (1.0 + p.coords.amax());
+    let (proj, (t, loc)) = tm
+        .project_local_point_and_get_location_with_max_dist(p, false, max_dist)
+        .unwrap_or_else(|| tm.project_local_point_and_get_location(p, false));
+    surface_point(mesh, trust, p, proj, t, loc)
+}
+
+/// The reported surface point of query `p` from its closest point `proj` (with parry's inside
+/// flag, from the feature's pseudo-normal) on triangle `tri_id`, at feature `loc`.
+fn surface_point(mesh: &Mesh, trust: &Trust, p: &Point3<f64>, proj: parry3d_f64::query::PointProjection, tri_id: u32, loc: TrianglePointLocation) -> SurfacePoint {
+    let tm = &mesh.trimesh;
+    let have_pseudo = tm.pseudo_normals_if_oriented().is_some();
+    let tri = tm.indices()[tri_id as usize];
+    let diff: Vector3<f64> = p - proj.point;
+    let dist = diff.norm();
+    let face_n = tm.triangle(tri_id).normal().map(|n| n.into_inner()).unwrap_or_else(Vector3::z);
+    let inside = if have_pseudo { proj.is_inside } else { diff.dot(&face_n) < 0.0 };
+    // The surface normal at c: the unit direction to p when p is off the surface (it lies
+    // in the normal cone at c), oriented outward; the face normal when p is on the surface.
+    let normal = if dist > 1e-12 * (1.0 + p.coords.norm()) {
+        let d = diff / dist;
+        if inside {
+            -d
+        } else {
+            d
+        }
+    } else {
+        face_n
+    };
+    SurfacePoint {
+        distance: if inside { -dist } else { dist },
+        closest: [proj.point.x, proj.point.y, proj.point.z],
+        normal: [normal.x, normal.y, normal.z],
+        triangle: tri_id,
+        sign_reliable: trust.reliable(tri, &loc, have_pseudo),
+    }
 }
 
 /// The closest point of triangle `triangle` of `mesh` to `p` (mesh frame and units): for the
@@ -487,6 +516,47 @@ mod tests {
             assert_eq!(s.closest, [proj.point.x, proj.point.y, proj.point.z], "point {k}");
             assert_eq!(closest_on_triangle(&mesh, s.triangle, q), s.closest, "point {k}");
         }
+    }
+
+    #[test]
+    fn bounded_lone_search_returns_the_unbounded_searchs_triangle_bit_for_bit() {
+        // Points whose closest point is shared by several triangles (just off every vertex and
+        // edge midpoint of a cylinder, where 2 to 6 triangles tie), points on the surface, and
+        // bounds from the tightest possible (the distance itself, as a repeated point gets) to a
+        // loose one from a neighbouring vertex: the bounded search returns the triangle, point
+        // and signed distance of the unbounded one, bit for bit.
+        let mesh = cylinder(5.0, 10.0, 40, 10);
+        assert!(mesh.is_oriented());
+        let (tm, trust) = (&mesh.trimesh, Trust::new(&mesh));
+        let verts = tm.vertices();
+        let mut pts = Vec::new();
+        for (k, v) in verts.iter().enumerate() {
+            let u = Vector3::new(0.0, v.y, v.z).try_normalize(1e-12).unwrap_or(Vector3::x());
+            for off in [0.0, 0.01, -0.01, 0.3] {
+                pts.push((v + u * off, verts[(k + 1) % verts.len()]));
+            }
+        }
+        for t in tm.indices() {
+            let (a, b) = (verts[t[0] as usize], verts[t[1] as usize]);
+            let mid = Point3::from((a.coords + b.coords) / 2.0);
+            let u = Vector3::new(0.0, mid.y, mid.z).try_normalize(1e-12).unwrap_or(Vector3::x());
+            pts.push((mid + u * 0.02, a));
+            pts.push((mid - u * 0.02, b));
+        }
+        let mut tied = 0;
+        for (k, (p, neighbour)) in pts.iter().enumerate() {
+            let (proj, (t, _)) = tm.project_local_point_and_get_location(p, false);
+            let d = (p - proj.point).norm();
+            let want = if proj.is_inside { -d } else { d };
+            tied += tm.indices().iter().enumerate().filter(|(u, _)| *u as u32 != t && (tm.triangle(*u as u32).distance_to_local_point(p, false) - d).abs() < 1e-12).count().min(1);
+            for upper in [d, d * 1.5 + 0.1, (p - neighbour).norm()] {
+                let s = lone_surface_point(&mesh, &trust, p, upper);
+                assert_eq!(s.triangle, t, "point {k}, bound {upper}");
+                assert_eq!(s.closest, [proj.point.x, proj.point.y, proj.point.z], "point {k}, bound {upper}");
+                assert_eq!(s.distance.to_bits(), want.to_bits(), "point {k}, bound {upper}");
+            }
+        }
+        assert!(tied > pts.len() / 2, "most points should have tied triangles: {tied} of {}", pts.len());
     }
 
     #[test]
