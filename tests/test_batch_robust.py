@@ -438,3 +438,29 @@ def test_an_unusable_out_folder_is_refused_before_any_archive(cell, tmp_path) ->
     with pytest.raises(InputError, match=r"--out cannot be written \(NotADirectoryError"):
         run_batch([scans], **cell, out_dir=a_file / "sub", workers=0, task=count_points)
     assert a_file.read_text() == "not a folder"
+
+
+_FORKSERVER_PROBE = """
+import socket, sys, time
+import multiprocessing.forkserver as fs
+if sys.argv[1] == "quiet":
+    fs.set_forkserver_preload(["cvrepair_rs._forkserver_quiet"])
+fs.ensure_running()
+s = socket.socket(socket.AF_UNIX)
+s.connect(fs._forkserver._forkserver_address)
+s.close()  # what a batch interrupted while requesting a worker leaves the forkserver
+time.sleep(1.5)
+"""
+
+
+def test_the_forkserver_ends_without_a_traceback_when_a_worker_request_is_cut_off():
+    """A Ctrl-C while the batch is connecting to the forkserver for a worker closes the connection
+    before the worker's file descriptors are sent: the stdlib forkserver then dies of EOFError
+    and prints its traceback under the batch's message (seen once in the Ctrl-C test above, a
+    narrow race). With the batch's preload it ends silently; without it the traceback appears
+    (the control run)."""
+    env = {**os.environ, "PYTHONPATH": PYTHON_PATH}
+    runs = {mode: subprocess.run([sys.executable, "-c", _FORKSERVER_PROBE, mode], env=env, capture_output=True,
+                                 text=True, timeout=60) for mode in ("quiet", "plain")}
+    assert "EOFError" in runs["plain"].stderr, runs["plain"].stderr
+    assert runs["quiet"].returncode == 0 and "Traceback" not in runs["quiet"].stderr, runs["quiet"].stderr

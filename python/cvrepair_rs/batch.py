@@ -34,6 +34,7 @@ import multiprocessing
 import os
 import re
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -802,6 +803,7 @@ def _init_local_worker(settings: BatchSettings, rust_threads: int, batch_pid: in
     # (records what is done, stops the pool), so a worker neither dies of it nor prints a
     # traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.excepthook = sys.__excepthook__  # the forkserver's quiet hook is for the forkserver only
     if batch_pid is not None:
         _die_with(batch_pid)
     _WORKER_SETTINGS = settings
@@ -1030,6 +1032,9 @@ def _start_forkserver() -> None:
     import signal
     from multiprocessing import forkserver
 
+    # a Ctrl-C while a worker is being requested must not leave the forkserver's traceback
+    # under the batch's one-line message (cvrepair_rs._forkserver_quiet)
+    forkserver.set_forkserver_preload(["cvrepair_rs._forkserver_quiet"])
     if threading.current_thread() is not threading.main_thread():
         forkserver.ensure_running()
         return
