@@ -481,23 +481,21 @@ fn run_level(
             .sqrt()
             .max(1e-12 * target.extent().max(1e-300));
         let inv_l = 1.0 / l;
-        // Fixed chunks summed in chunk order: rayon's fold/reduce tree follows work stealing,
-        // so its float sums (and the registration's last bits) would differ between runs.
-        let partials: Vec<factor::Normals> = matches
-            .par_chunks(NORMALS_CHUNK)
-            .zip(abs_r.par_chunks(NORMALS_CHUNK))
-            .map(|(ms, rs)| {
-                let mut acc = factor::Normals::zero();
-                for ((q, m), r) in ms.iter().zip(rs) {
-                    if *r <= trim_cut {
-                        let w = p.kernel.weight(*r, k_thr);
-                        acc.add(method, q, &m.point, m.normal.as_ref(), w, &c, inv_l);
-                    }
+        // summed in a fixed order: the registration's last bits must not follow the scheduling
+        let acc = crate::numeric::ordered_par_fold(
+            matches.len(),
+            NORMALS_CHUNK,
+            factor::Normals::zero,
+            |mut acc, i| {
+                let ((q, m), r) = (&matches[i], abs_r[i]);
+                if r <= trim_cut {
+                    let w = p.kernel.weight(r, k_thr);
+                    acc.add(method, q, &m.point, m.normal.as_ref(), w, &c, inv_l);
                 }
                 acc
-            })
-            .collect();
-        let acc = partials.into_iter().fold(factor::Normals::zero(), factor::Normals::merge);
+            },
+            factor::Normals::merge,
+        );
         if !(acc.weight_sum > 0.0) {
             return Err(Error::Registration(format!(
                 "every correspondence got zero weight (kernel {} with scale {sigma:.3e}); \
